@@ -1,0 +1,98 @@
+"""Hyper-parameters of 3DFeat-Net, with the paper's / original code's defaults.
+
+Every field is documented with its source (Yew & Lee, ECCV 2018, and the facts of the original
+implementation listed in REFERENCE.md). Configs are frozen dataclasses so that they can be passed
+as static arguments to ``jax.jit``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatNetConfig:
+    """Model, clustering and inference settings.
+
+    Attributes:
+      radius: ball-query radius r of a cluster, metres (paper: 2.0).
+      nsample: points per cluster (original: 64).
+      num_clusters: K, FPS cluster centres per cloud during training (paper: 512).
+      descriptor_dim: d, descriptor length (paper: 32).
+      detector_mlp: per-point MLP widths of the detector (64-128-256).
+      detector_head: MLP after max-pooling in the detector (128-64).
+      descriptor_mlp: first per-point MLP of the descriptor (32-64).
+      descriptor_mid: width of the Dense+BN (no ReLU) after concatenation (128; 256 when d > 64).
+      bn_decay: BatchNorm running-average momentum (TF default 0.9).
+      bn_epsilon: BatchNorm epsilon (1e-3).
+      margin: triplet-loss margin gamma (0.2).
+      use_attention: weight the alignment loss by detector attention (False in pretraining).
+      use_rotation: rotate clusters by the detector orientation (False in pretraining).
+      nms_radius: r_nms, metres (Oxford/KITTI 0.5; ETH 0.3).
+      nms_neighbors: neighbours looked at by NMS (original: 50 nearest within r_nms).
+      beta: drop keypoints whose attention < beta * max attention (0.01).
+      max_keypoints: M, strongest keypoints kept (1024).
+      chunk_size: centres processed per chunk at inference (memory bound, no effect on results).
+      min_points: fewest valid points a cloud must have to be processed.
+    """
+
+    radius: float = 2.0
+    nsample: int = 64
+    num_clusters: int = 512
+    descriptor_dim: int = 32
+    detector_mlp: tuple[int, ...] = (64, 128, 256)
+    detector_head: tuple[int, ...] = (128, 64)
+    descriptor_mlp: tuple[int, ...] = (32, 64)
+    descriptor_mid: int = 128
+    bn_decay: float = 0.9
+    bn_epsilon: float = 1e-3
+    margin: float = 0.2
+    use_attention: bool = True
+    use_rotation: bool = True
+    nms_radius: float = 0.5
+    nms_neighbors: int = 50
+    beta: float = 0.01
+    max_keypoints: int = 1024
+    chunk_size: int = 2048
+    min_points: int = 64
+
+    def replace(self, **kwargs: Any) -> "FeatNetConfig":
+        return dataclasses.replace(self, **kwargs)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "FeatNetConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown FeatNetConfig fields: {sorted(unknown)}")
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**kw)
+
+
+@dataclasses.dataclass(frozen=True)
+class RansacConfig:
+    """RANSAC settings of the paper's registration protocol.
+
+    Attributes:
+      threshold: inlier distance, metres (1.0).
+      confidence: adaptive stopping confidence (0.99): N = log(1-p) / log(1-w^3).
+      max_iterations: iteration cap (10,000).
+      min_iterations: fewest iterations (10).
+      batch_size: hypotheses evaluated per vectorised batch (no effect on the adaptive count).
+    """
+
+    threshold: float = 1.0
+    confidence: float = 0.99
+    max_iterations: int = 10_000
+    min_iterations: int = 10
+    batch_size: int = 500
+
+    def replace(self, **kwargs: Any) -> "RansacConfig":
+        return dataclasses.replace(self, **kwargs)
