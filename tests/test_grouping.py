@@ -1,0 +1,117 @@
+"""Ball query and grouping against brute-force NumPy references."""
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from featnet_jax.grouping import ball_query, group_points, rotate_z
+
+
+def ball_query_reference(points, centres, radius, nsample):
+    r2 = np.float32(radius) ** 2
+    idx = np.full((len(centres), nsample), -1, np.int32)
+    cnt = np.zeros(len(centres), np.int32)
+    for m, c in enumerate(centres):
+        d2 = ((points[:, 0] - c[0]) ** 2 + (points[:, 1] - c[1]) ** 2
+              + (points[:, 2] - c[2]) ** 2)
+        inside = np.nonzero(d2 <= r2)[0][:nsample]
+        cnt[m] = len(inside)
+        if len(inside):
+            idx[m, :] = inside[0]
+            idx[m, :len(inside)] = inside
+    return idx, cnt
+
+
+def _cloud(seed, n=600, scale=4.0):
+    return np.random.default_rng(seed).uniform(-scale, scale, (n, 3)).astype(np.float32)
+
+
+@pytest.mark.parametrize("chunk", [7, 64, 1024])
+def test_ball_query_matches_reference(chunk):
+    pts = _cloud(0)
+    rng = np.random.default_rng(1)
+    centres = np.concatenate([pts[:50], rng.uniform(-4, 4, (40, 3)),
+                              np.full((3, 3), 100.0)]).astype(np.float32)  # 3 empty balls
+    idx, cnt = ball_query(pts, centres, 1.0, 16, chunk_size=chunk)
+    ridx, rcnt = ball_query_reference(pts, centres, 1.0, 16)
+    np.testing.assert_array_equal(np.asarray(idx), ridx)
+    np.testing.assert_array_equal(np.asarray(cnt), rcnt)
+    assert (np.asarray(cnt)[-3:] == 0).all() and (np.asarray(idx)[-3:] == -1).all()
+
+
+def test_centre_in_own_ball():
+    # Large coordinates and a tiny radius: a point is still in its own ball.
+    pts = (_cloud(2, 300) * 1e4).astype(np.float32)
+    idx, cnt = ball_query(pts, pts, 1e-3, 4)
+    idx = np.asarray(idx)
+    assert (np.asarray(cnt) >= 1).all()
+    assert all(i in idx[i] for i in range(len(pts)))
+
+
+def test_random_subset_is_in_ball_and_uniform():
+    pts = _cloud(3, 400, 1.0)
+    centres = np.zeros((1, 3), np.float32)
+    ridx, rcnt = ball_query_reference(pts, centres, 0.8, 400)
+    in_ball = set(ridx[0, :rcnt[0]].tolist())
+    ns = 8
+    hits = np.zeros(len(pts))
+    for s in range(200):
+        idx, cnt = ball_query(pts, centres, 0.8, ns, key=jax.random.PRNGKey(s))
+        row = np.asarray(idx)[0]
+        assert int(cnt[0]) == min(ns, len(in_ball))
+        assert len(set(row.tolist())) == ns and set(row.tolist()) <= in_ball
+        hits[row] += 1
+    # each in-ball point is drawn with probability ns / |ball| (loose binomial bound)
+    p = ns / len(in_ball)
+    members = np.array(sorted(in_ball))
+    assert abs(hits[members].mean() - 200 * p) < 1e-9
+    assert hits[members].max() < 200 * p + 6 * np.sqrt(200 * p)
+    assert hits.sum() == hits[members].sum()
+
+
+def test_random_subset_small_ball_padding():
+    pts = np.array([[0, 0, 0], [5, 0, 0], [0.1, 0, 0], [9, 9, 9]], np.float32)
+    idx, cnt = ball_query(pts, pts[:1], 0.5, 6, key=jax.random.PRNGKey(0))
+    row = np.asarray(idx)[0]
+    assert int(cnt[0]) == 2 and set(row.tolist()) == {0, 2}
+    assert (row[2:] == row[0]).all()
+
+
+def test_group_points_and_rotation():
+    pts = _cloud(4, 200)
+    centres = np.concatenate([pts[:5], np.full((1, 3), 50.0, np.float32)])
+    idx, _ = ball_query(pts, centres, 2.0, 8)
+    ang = np.linspace(-3, 3, 6).astype(np.float32)
+    g = np.asarray(group_points(pts, centres, idx, 2.0))
+    gr = np.asarray(group_points(pts, centres, idx, 2.0, angles=ang))
+    i = np.asarray(idx)
+    ref = (pts[np.maximum(i, 0)] - centres[:, None]) / 2.0
+    ref[i < 0] = 0
+    np.testing.assert_allclose(g, ref, atol=1e-6)
+    assert (g[-1] == 0).all() and (gr[-1] == 0).all()
+    c, s = np.cos(-ang)[:, None], np.sin(-ang)[:, None]
+    np.testing.assert_allclose(gr[..., 0], c * ref[..., 0] - s * ref[..., 1], atol=1e-5)
+    np.testing.assert_allclose(gr[..., 1], s * ref[..., 0] + c * ref[..., 1], atol=1e-5)
+    # rotate_z composes: R(a) R(-a) = I
+    back = np.asarray(rotate_z(jnp.asarray(gr), jnp.asarray(ang)[:, None]))
+    np.testing.assert_allclose(back, g, atol=1e-5)
+
+
+def test_ball_query_memory_bounded():
+    code = textwrap.dedent("""
+        import resource, numpy as np, jax
+        from featnet_jax.grouping import ball_query
+        pts = np.random.default_rng(0).uniform(-30, 30, (16384, 3)).astype(np.float32)
+        idx, cnt = ball_query(pts, pts, 2.0, 64)
+        jax.block_until_ready(idx)
+        assert (np.asarray(cnt) >= 1).all()
+        print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=300)
+    peak_kib = int(out.stdout.strip().splitlines()[-1])
+    assert peak_kib < 2 * 1024 * 1024, f"peak RSS {peak_kib / 1024:.0f} MiB"
