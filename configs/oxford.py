@@ -1,0 +1,72 @@
+r"""Oxford RobotCar, the paper's recipe (Yew & Lee, ECCV 2018, Sec. 4 and 5; REFERENCE.md).
+
+  python -m experiments.train --dataset=oxford --data_dir=DATA --workdir=RUN
+  python -m experiments.train --config=configs/oxford.py --config.data_dir=DATA \
+      --config.optimizer.lr=1e-4 --workdir=RUN
+
+Weak supervision only (GPS-tagged triplets), Adam with a constant learning rate of 1e-5, batches of
+6 triplets of 4,096 points, K = 512 clusters of nsample = 64 points, r = 2 m; phase 1 "pretrain"
+(2 epochs: no rotation, uniform attention, no Rotate1D), then phase 2 "full" (~65 epochs; the
+paper trains 60-70) with the detector freshly initialised and the descriptor from phase 1.
+"""
+from __future__ import annotations
+
+import ml_collections
+
+
+def get_base_config() -> ml_collections.ConfigDict:
+    """Every field of a training run with the paper's values (shared by all datasets)."""
+    c = ml_collections.ConfigDict()
+    c.dataset = "oxford"          # reader name in featnet_jax.datasets.DATASETS
+    c.data_dir = ""               # dataset root (train/, clusters/); --data_dir sets it
+    c.seed = 0                    # parameters, data order, augmentations: all from this seed
+
+    # Network (FeatNetConfig fields; the rest keep their defaults, see featnet_jax/config.py).
+    c.model = ml_collections.ConfigDict()
+    c.model.radius = 2.0          # r, metres (paper Sec. 3.1)
+    c.model.nsample = 64          # points per cluster (original code)
+    c.model.num_clusters = 512    # K, FPS centres per training cloud (paper Sec. 4)
+    c.model.descriptor_dim = 32   # d (paper Sec. 5)
+    c.model.margin = 0.2          # triplet margin gamma (paper Sec. 4)
+
+    # Input pipeline (REFERENCE.md "Training protocol").
+    c.batch_size = 6              # triplets per step (paper Sec. 4)
+    c.num_points = 4096           # points per cloud after random downsampling (paper Sec. 4)
+    c.crop_radius = 20.0          # R, metres, crop around the cloud origin (paper Sec. 4)
+    c.prefetch = 4                # batches prepared ahead by background threads
+    c.num_workers = 2             # data threads
+
+    # Schedule. Phase lengths in epochs (over the training clouds) unless *_steps > 0.
+    c.pretrain_epochs = 2.0       # phase 1 (paper Sec. 4)
+    c.pretrain_steps = -1
+    c.full_epochs = 65.0          # phase 2 (paper: 60-70 epochs)
+    c.full_steps = -1
+
+    # Loss: "weak" (paper, GPS triplets), "pose", "weak+pose" (need exact poses: synthetic data).
+    c.loss = "weak"
+    c.pretrain_loss = ""          # loss of phase 1 ("": same as c.loss)
+
+    c.optimizer = ml_collections.ConfigDict()
+    c.optimizer.name = "adam"     # adam | adamw | sgd
+    c.optimizer.lr = 1e-5         # paper Sec. 4: constant 1e-5
+    c.optimizer.schedule = "constant"   # constant | cosine | step (per phase, over its steps)
+    c.optimizer.warmup_steps = 0
+    c.optimizer.decay_every = 1000      # step schedule: multiply by decay_rate every N steps
+    c.optimizer.decay_rate = 0.5
+    c.optimizer.final_lr_fraction = 0.05  # cosine: final lr = lr * this
+    c.optimizer.weight_decay = 0.0        # adamw only
+    c.optimizer.grad_clip_norm = 0.0      # 0: no clipping
+
+    # Checkpoints, validation, logging (steps are counted within a phase).
+    c.checkpoint_every_steps = 500
+    c.keep_checkpoints = 3        # the last few; the best by validation FPR@95 is kept as well
+    c.eval_every_steps = 1000     # FPR@95 on clusters/ (0: only at the end of each phase)
+    c.eval_num_pairs = 2000       # cluster pairs used (0: all), a fixed random subset
+    c.eval_batch_size = 512       # clusters per jitted call
+    c.log_every_steps = 50        # scalars to TensorBoard and metrics.jsonl
+    return c
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    del arg
+    return get_base_config()

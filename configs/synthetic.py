@@ -1,0 +1,42 @@
+r"""Synthetic drives from the simulator (``experiments.make_synthetic``), with exact poses.
+
+  python -m experiments.make_synthetic --preset=default --out=DATA --seed=0
+  python -m experiments.train --dataset=synthetic --data_dir=DATA --workdir=RUN
+  python -m experiments.train --dataset=synthetic --data_dir=DATA --workdir=RUN \
+      --config.loss=weak --config.optimizer.lr=1e-5 --config.optimizer.schedule=constant
+
+Faster than the paper's recipe, because a CPU affords a few thousand steps rather than the
+paper's ~250k (34 h on a GPU), and why:
+* loss "weak+pose": the simulator knows exact poses, so a pose-supervised contrastive term on
+  clusters at the same world location gives a dense, direct signal beside the paper's weak
+  triplet loss (a trial with the weak loss alone at 1,200 steps left it at the margin);
+* Adam 1e-3 with cosine decay to 5 %: converges within a short run (1e-5 constant needs ~100x
+  more steps);
+* K = 256 clusters per cloud: half the cost of a step; K only matters in training (inference
+  uses every point as a centre). nsample stays 64 so the shipped config matches inference;
+* phases by steps (not epochs): 400 pretrain + 3,000 full steps; frequent validation/checkpoints.
+Everything else (B = 6, 4,096 points, r = 2 m, d = 32, margin 0.2) is the paper's.
+"""
+from __future__ import annotations
+
+import ml_collections
+
+from configs.oxford import get_base_config
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    del arg
+    c = get_base_config()
+    c.dataset = "synthetic"
+    c.loss = "weak+pose"
+    c.model.num_clusters = 256
+    c.optimizer.lr = 1e-3
+    c.optimizer.schedule = "cosine"
+    c.optimizer.warmup_steps = 50
+    c.pretrain_steps = 400
+    c.full_steps = 3000
+    c.checkpoint_every_steps = 100
+    c.eval_every_steps = 250
+    c.eval_num_pairs = 2000
+    c.log_every_steps = 10
+    return c
