@@ -1,0 +1,58 @@
+"""Shared helpers of the benchmarks: matmul peak, median timing, the final JSON line."""
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+
+def block(x: Any) -> Any:
+    """Wait for every array in a pytree."""
+    return jax.block_until_ready(x)
+
+
+def time_fn(fn: Callable[[], Any], runs: int = 5, warmup: int = 1) -> dict[str, float]:
+    """Time ``fn()`` (which must return JAX arrays): compile/first call apart, then ``runs`` calls.
+
+    Returns {'first_s': first call incl. compilation, 'median_s', 'min_s', 'max_s', 'runs'}.
+    """
+    t0 = time.perf_counter()
+    block(fn())
+    first = time.perf_counter() - t0
+    for _ in range(max(warmup - 1, 0)):
+        block(fn())
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        block(fn())
+        times.append(time.perf_counter() - t0)
+    return {"first_s": first, "median_s": statistics.median(times), "min_s": min(times),
+            "max_s": max(times), "runs": runs}
+
+
+def matmul_peak_gflops(n: int = 2048, runs: int = 5) -> float:
+    """Measured float32 matmul throughput (GFLOP/s) of an n x n x n product on this machine."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.float32)
+    f = jax.jit(lambda x, y: x @ y)
+    t = time_fn(lambda: f(a, b), runs=runs)
+    return 2.0 * n ** 3 / t["min_s"] / 1e9
+
+
+def machine_load() -> dict[str, float]:
+    """1-minute load average and CPU count (other processes distort timings)."""
+    try:
+        load1 = os.getloadavg()[0]
+    except OSError:
+        load1 = float("nan")
+    return {"load1": load1, "cpus": os.cpu_count() or 0}
+
+
+def print_json(figures: dict[str, Any]) -> None:
+    """Print the figures as the last line: one JSON object."""
+    print(json.dumps(figures, sort_keys=True), flush=True)

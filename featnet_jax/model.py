@@ -1,0 +1,160 @@
+"""3DFeat-Net detector and descriptor networks (Yew & Lee, ECCV 2018, Sec. 3; REFERENCE.md).
+
+Both networks act on grouped clusters ``(..., M, nsample, 3)`` of normalised coordinates
+``(p - c) / r``. Every layer is a shared per-point (1x1-conv) ``Dense`` followed by BatchNorm and
+(mostly) ReLU, built from one block, :class:`SharedMLP`.
+
+Implementation notes (no effect on the function computed):
+- A ``Dense`` directly followed by BatchNorm has no bias: BN subtracts the batch mean, so such a
+  bias is cancelled exactly in training and folded into the running mean in evaluation.
+- :class:`BatchNorm` is a small module with flax's variable layout (``params: scale, bias``;
+  ``batch_stats: mean, var``) and TF semantics (decay 0.9, epsilon 1e-3, biased batch variance,
+  ``running = decay * running + (1 - decay) * batch``). It computes the statistics of a
+  ``(rows, channels)`` view in one pass (E[x], E[x^2]), which XLA:CPU differentiates without the
+  transposes flax's generic BatchNorm produced.
+- The descriptor's Dense on ``concat(point feature, pooled feature)`` is computed as
+  ``h @ W[:64] + (pooled @ W[64:])`` broadcast over the points: the same product, half the FLOPs.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from featnet_jax.config import FeatNetConfig
+
+_INIT = nn.initializers.variance_scaling(2.0, "fan_in", "truncated_normal")  # He init
+
+
+class BatchNorm(nn.Module):
+    """BatchNorm over all axes but the last, with running statistics in ``batch_stats``.
+
+    Attributes:
+      momentum: running-average decay (TF default 0.9).
+      epsilon: added to the variance (1e-3).
+    """
+
+    momentum: float = 0.9
+    epsilon: float = 1e-3
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+        c = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
+        ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
+        ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
+        if train:
+            x2 = x.reshape(-1, c)
+            mean = jnp.mean(x2, axis=0)
+            var = jnp.maximum(jnp.mean(jnp.square(x2), axis=0) - jnp.square(mean), 0.0)
+            if not self.is_initializing():
+                m = self.momentum
+                ra_mean.value = m * ra_mean.value + (1.0 - m) * jax.lax.stop_gradient(mean)
+                ra_var.value = m * ra_var.value + (1.0 - m) * jax.lax.stop_gradient(var)
+        else:
+            mean, var = ra_mean.value, ra_var.value
+        mul = scale * jax.lax.rsqrt(var + self.epsilon)
+        return x * mul + (bias - mean * mul)
+
+
+class SharedMLP(nn.Module):
+    """Shared per-point layers: ``Dense -> BatchNorm -> ReLU`` for each width.
+
+    Attributes:
+      widths: output channels of each layer.
+      final_relu: apply ReLU after the last layer (the original's ``final_relu=False`` drops it).
+      bn_decay, bn_epsilon: BatchNorm settings.
+    """
+
+    widths: Sequence[int]
+    final_relu: bool = True
+    bn_decay: float = 0.9
+    bn_epsilon: float = 1e-3
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+        for i, w in enumerate(self.widths):
+            x = nn.Dense(w, use_bias=False, kernel_init=_INIT, name=f"dense_{i}")(x)
+            x = BatchNorm(self.bn_decay, self.bn_epsilon, name=f"bn_{i}")(x, train)
+            if self.final_relu or i + 1 < len(self.widths):
+                x = nn.relu(x)
+        return x
+
+
+class Detector(nn.Module):
+    """Attention and orientation of each cluster (REFERENCE.md "Detector").
+
+    Per-point MLP 64-128-256, max-pool over the points, MLP 128-64, then an attention head
+    Dense(1) + softplus and an orientation head Dense(2), l2-normalised, angle = atan2(v1, v0).
+    """
+
+    config: FeatNetConfig = FeatNetConfig()
+
+    @nn.compact
+    def __call__(self, grouped: jax.Array, train: bool):
+        """grouped: (..., M, nsample, 3). Returns attention (..., M) >= 0, orientation (..., M)."""
+        cfg = self.config
+        bn = dict(bn_decay=cfg.bn_decay, bn_epsilon=cfg.bn_epsilon)
+        h = SharedMLP(cfg.detector_mlp, name="point_mlp", **bn)(grouped, train)
+        h = jnp.max(h, axis=-2)
+        h = SharedMLP(cfg.detector_head, name="head_mlp", **bn)(h, train)
+        att = nn.softplus(nn.Dense(1, kernel_init=_INIT, name="attention")(h))[..., 0]
+        v = nn.Dense(2, kernel_init=_INIT, name="orientation")(h)
+        # atan2 is scale invariant, so the l2-normalisation of v does not change the angle.
+        ori = jnp.arctan2(v[..., 1], v[..., 0])
+        return att, ori
+
+
+class Descriptor(nn.Module):
+    """Descriptor of each canonical (rotated) cluster (REFERENCE.md "Descriptor").
+
+    Per-point MLP 32-64, max-pool, concatenate the pooled vector to each point, Dense 128 + BN
+    (no ReLU; 256 when d > 64), max-pool, Dense d + BN (no ReLU), l2-normalise.
+    """
+
+    config: FeatNetConfig = FeatNetConfig()
+
+    @nn.compact
+    def __call__(self, grouped: jax.Array, train: bool) -> jax.Array:
+        """grouped: (..., M, nsample, 3) canonical clusters. Returns (..., M, d) unit vectors."""
+        cfg = self.config
+        bn = dict(bn_decay=cfg.bn_decay, bn_epsilon=cfg.bn_epsilon)
+        h = SharedMLP(cfg.descriptor_mlp, name="point_mlp", **bn)(grouped, train)
+        pooled = jnp.max(h, axis=-2, keepdims=True)
+        c = h.shape[-1]
+        mid = cfg.descriptor_mid if cfg.descriptor_dim <= 64 else max(cfg.descriptor_mid, 256)
+        kernel = self.param("mid_kernel", _INIT, (2 * c, mid), jnp.float32)
+        h = h @ kernel[:c] + pooled @ kernel[c:]   # == concat([h, pooled]) @ kernel
+        h = BatchNorm(cfg.bn_decay, cfg.bn_epsilon, name="mid_bn")(h, train)
+        h = jnp.max(h, axis=-2)
+        f = SharedMLP((cfg.descriptor_dim,), final_relu=False, name="out_mlp", **bn)(h, train)
+        return f * jax.lax.rsqrt(jnp.maximum(jnp.sum(f * f, axis=-1, keepdims=True), 1e-12))
+
+
+class FeatNet(nn.Module):
+    """Detector + descriptor. Variables ``{'params', 'batch_stats'}`` with submodules
+    ``detector`` and ``descriptor``."""
+
+    config: FeatNetConfig = FeatNetConfig()
+
+    def setup(self):
+        self.detector = Detector(self.config)
+        self.descriptor = Descriptor(self.config)
+
+    def detect(self, grouped: jax.Array, train: bool = False):
+        """grouped (..., M, ns, 3) -> attention (..., M) >= 0, orientation (..., M) radians."""
+        return self.detector(grouped, train)
+
+    def describe(self, grouped_canonical: jax.Array, train: bool = False) -> jax.Array:
+        """grouped_canonical (..., M, ns, 3) -> (..., M, d) unit descriptors."""
+        return self.descriptor(grouped_canonical, train)
+
+    def __call__(self, grouped: jax.Array, train: bool = False):
+        """Both networks on the same (unrotated) clusters (used by ``init``).
+
+        Returns (attention (..., M), orientation (..., M), descriptors (..., M, d))."""
+        att, ori = self.detect(grouped, train)
+        return att, ori, self.describe(grouped, train)

@@ -1,0 +1,104 @@
+"""Detector / descriptor: shapes, BatchNorm semantics and exact invariances with random weights."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from featnet_jax.config import FeatNetConfig
+from featnet_jax.grouping import ball_query, group_points, rotate_z
+from featnet_jax.model import BatchNorm, FeatNet
+
+CFG = FeatNetConfig(nsample=32)
+
+
+@pytest.fixture(scope="module")
+def net_and_vars():
+    net = FeatNet(CFG)
+    x = jax.random.normal(jax.random.PRNGKey(0), (4, 8, CFG.nsample, 3))
+    variables = net.init(jax.random.PRNGKey(1), x, False)
+    # non-trivial running statistics, so eval mode is not the identity normalisation
+    _, upd = net.apply(variables, x * 0.5 + 0.1, True, mutable=["batch_stats"])
+    return net, {"params": variables["params"], "batch_stats": upd["batch_stats"]}
+
+
+def test_shapes_and_ranges(net_and_vars):
+    net, v = net_and_vars
+    x = jax.random.normal(jax.random.PRNGKey(2), (3, 5, CFG.nsample, 3))
+    att, ori, desc = net.apply(v, x, False)
+    assert att.shape == (3, 5) and ori.shape == (3, 5) and desc.shape == (3, 5, 32)
+    assert (att >= 0).all() and (jnp.abs(ori) <= np.pi).all()
+    np.testing.assert_allclose(jnp.linalg.norm(desc, axis=-1), 1.0, atol=1e-5)
+    assert set(v["params"]) == {"detector", "descriptor"}
+
+
+def test_wide_descriptor_block():
+    net = FeatNet(CFG.replace(descriptor_dim=96))
+    v = jax.eval_shape(lambda k, x: net.init(k, x, False), jax.random.PRNGKey(0),
+                       jnp.zeros((2, CFG.nsample, 3)))
+    assert v["params"]["descriptor"]["mid_kernel"].shape == (128, 256)
+
+
+def test_batchnorm_matches_numpy():
+    x = np.random.default_rng(0).normal(2.0, 3.0, (4, 7, 5)).astype(np.float32)
+    bn = BatchNorm(0.9, 1e-3)
+    v = bn.init(jax.random.PRNGKey(0), x, False)
+    y, upd = bn.apply(v, x, True, mutable=["batch_stats"])
+    m, var = x.reshape(-1, 5).mean(0), x.reshape(-1, 5).var(0)
+    np.testing.assert_allclose(y, (x - m) / np.sqrt(var + 1e-3), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(upd["batch_stats"]["mean"], 0.1 * m, rtol=1e-5)
+    np.testing.assert_allclose(upd["batch_stats"]["var"], 0.9 + 0.1 * var, rtol=1e-5)
+    y_eval = bn.apply({"params": v["params"], "batch_stats": upd["batch_stats"]}, x, False)
+    ref = (x - 0.1 * m) / np.sqrt(0.9 + 0.1 * var + 1e-3)
+    np.testing.assert_allclose(y_eval, ref, rtol=1e-4, atol=1e-4)
+
+
+def _cloud(seed, n=400):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-3, 3, (n, 3)).astype(np.float32)
+
+
+def test_descriptor_invariant_to_translation(net_and_vars):
+    net, v = net_and_vars
+    pts = _cloud(0)
+    centres = pts[:6]
+    shift = np.array([12.5, -7.25, 3.0], np.float32)
+    idx, _ = ball_query(pts, centres, 2.0, CFG.nsample)
+    g1 = group_points(pts, centres, idx, 2.0)
+    g2 = group_points(pts + shift, centres + shift, idx, 2.0)
+    d1 = net.apply(v, g1, False, method=FeatNet.describe)
+    d2 = net.apply(v, g2, False, method=FeatNet.describe)
+    np.testing.assert_allclose(d1, d2, atol=2e-5)
+
+
+def test_descriptor_invariant_to_point_permutation(net_and_vars):
+    net, v = net_and_vars
+    g = jax.random.normal(jax.random.PRNGKey(3), (6, CFG.nsample, 3)) * 0.4
+    perm = np.random.default_rng(1).permutation(CFG.nsample)
+    d1 = net.apply(v, g, False, method=FeatNet.describe)
+    d2 = net.apply(v, g[:, perm], False, method=FeatNet.describe)
+    np.testing.assert_allclose(d1, d2, atol=1e-6)
+    a1, o1 = net.apply(v, g, False, method=FeatNet.detect)
+    a2, o2 = net.apply(v, g[:, perm], False, method=FeatNet.detect)
+    np.testing.assert_allclose(a1, a2, atol=1e-6)
+    np.testing.assert_allclose(o1, o2, atol=1e-6)
+
+
+def test_rotation_with_orientation_gives_same_descriptor(net_and_vars):
+    net, v = net_and_vars
+    pts = _cloud(4)
+    centres = pts[:6]
+    idx, _ = ball_query(pts, centres, 2.0, CFG.nsample)
+    theta = np.linspace(-2.0, 2.5, 6).astype(np.float32)
+    phi = np.float32(0.7)
+    rot = np.asarray(rotate_z(jnp.asarray(pts), phi))
+    rot_c = rot[:6]
+    g1 = group_points(pts, centres, idx, 2.0, angles=theta)
+    g2 = group_points(rot, rot_c, idx, 2.0, angles=theta + phi)
+    np.testing.assert_allclose(g1, g2, atol=1e-5)
+    d1 = net.apply(v, g1, False, method=FeatNet.describe)
+    d2 = net.apply(v, g2, False, method=FeatNet.describe)
+    np.testing.assert_allclose(d1, d2, atol=1e-4)
+    # and a plain rotation without the orientation change does change it
+    g3 = group_points(rot, rot_c, idx, 2.0, angles=theta)
+    d3 = net.apply(v, g3, False, method=FeatNet.describe)
+    assert np.abs(np.asarray(d1) - np.asarray(d3)).max() > 1e-2
