@@ -35,6 +35,12 @@ class FeatNetConfig:
       max_keypoints: M, strongest keypoints kept (1024).
       chunk_size: centres processed per chunk at inference (memory bound, no effect on results).
       min_points: fewest valid points a cloud must have to be processed.
+      pose_weight: weight of the pose-supervised contrastive term (loss "weak+pose"; not in the
+        paper: synthetic data only).
+      pose_pos_margin, pose_neg_margin: its margins in descriptor distance (FCGF's 0.1 / 1.4).
+      pose_neg_radius: clusters whose centres are farther apart than this (metres) are negatives
+        (2 r: their balls do not overlap).
+      pose_min_points: a corresponding cluster of the positive with fewer points is not used.
     """
 
     radius: float = 2.0
@@ -56,6 +62,11 @@ class FeatNetConfig:
     max_keypoints: int = 1024
     chunk_size: int = 2048
     min_points: int = 64
+    pose_weight: float = 1.0
+    pose_pos_margin: float = 0.1
+    pose_neg_margin: float = 1.4
+    pose_neg_radius: float = 4.0
+    pose_min_points: int = 8
 
     def replace(self, **kwargs: Any) -> "FeatNetConfig":
         return dataclasses.replace(self, **kwargs)
