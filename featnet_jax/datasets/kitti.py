@@ -19,7 +19,7 @@ import numpy as np
 
 from featnet_jax.datasets.base import read_layout_bin, register, require_dir
 from featnet_jax.datasets.oxford import OxfordDataset
-from featnet_jax.errors import DatasetError
+from featnet_jax.errors import DatasetError, PointCloudError
 
 
 @register("kitti")
@@ -121,3 +121,46 @@ def list_sequences(kitti_root: str | os.PathLike) -> list[str]:
     require_dir(root / "poses", "KITTI ground-truth poses/XX.txt")
     return sorted(p.name for p in seq.iterdir()
                   if p.is_dir() and (root / "poses" / f"{p.name}.txt").is_file())
+
+
+# ---- preparation (what the original MATLAB did; experiments/prepare_kitti.py) --------------
+
+def select_keyframes(positions: np.ndarray, spacing: float) -> np.ndarray:
+    """Keep a frame every ``spacing`` metres of trajectory: ``positions (F, 3)`` -> indices.
+
+    Frame 0, then for every multiple k * spacing of the travelled path length the first frame at
+    or beyond it (so the spacing does not drift; a stationary car adds no frames).
+    """
+    positions = np.asarray(positions, dtype=np.float64)
+    if len(positions) == 0:
+        return np.zeros(0, dtype=np.int64)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))])
+    marks = np.arange(0.0, s[-1] + 1e-9, spacing)
+    return np.unique(np.searchsorted(s, marks - 1e-9, side="left")).astype(np.int64)
+
+
+def preprocess_scan(xyz: np.ndarray, voxel_size: float = 0.2, normals_knn: int = 9,
+                    normals_radius: float = 0.0, source: str = "scan") -> np.ndarray:
+    """Raw scan ``(N, 3)`` -> ``(M, 6)`` float32 ``x y z nx ny nz``: Open3D VoxelGrid
+    (``voxel_size`` m, points of a voxel averaged), normals from the ``normals_knn`` nearest
+    neighbours (or within ``normals_radius`` m when > 0), oriented towards the sensor (origin)."""
+    import open3d as o3d
+
+    if len(xyz) == 0:
+        raise PointCloudError(f"{source}: empty scan")
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, dtype=np.float64)))
+    if voxel_size > 0:
+        pc = pc.voxel_down_sample(voxel_size)
+    param = (o3d.geometry.KDTreeSearchParamHybrid(radius=normals_radius, max_nn=max(normals_knn, 30))
+             if normals_radius > 0 else o3d.geometry.KDTreeSearchParamKNN(knn=normals_knn))
+    pc.estimate_normals(param)
+    pc.orient_normals_towards_camera_location(np.zeros(3))
+    return np.concatenate([np.asarray(pc.points), np.asarray(pc.normals)], 1).astype(np.float32)
+
+
+def near_pairs(positions: np.ndarray, max_distance: float) -> list[tuple[int, int]]:
+    """``(i, j)``, ``i < j``, with ``||p_i - p_j|| < max_distance`` (positions ``(K, 3)``)."""
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(positions).query_pairs(max_distance - 1e-9, output_type="ndarray")
+    return sorted((int(min(a, b)), int(max(a, b))) for a, b in pairs)
