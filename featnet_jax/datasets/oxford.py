@@ -273,7 +273,7 @@ class OxfordDataset:
         with self._lock:
             if self._entries is None:
                 self._entries = parse_train_txt(self.train_dir / "train.txt")
-                self._neg_counts = None
+                self._excluded_cache = [None] * len(self._entries)
             return self._entries
 
     @property
@@ -291,8 +291,15 @@ class OxfordDataset:
         return self.entries[index].non_negatives
 
     def _excluded(self, index: int) -> np.ndarray:
-        e = self.entries[index]
-        return np.union1d(np.union1d(e.positives, e.non_negatives), [index])
+        """Sorted unique indices that are not negatives of ``index``: itself, its positives and
+        non-negatives (cached)."""
+        entries = self.entries
+        ex = self._excluded_cache[index]
+        if ex is None:
+            e = entries[index]
+            ex = np.union1d(np.union1d(e.positives, e.non_negatives), [index])
+            self._excluded_cache[index] = ex
+        return ex
 
     def negatives(self, index: int) -> np.ndarray:
         """All clouds that are neither the anchor, a positive nor a non-negative."""
