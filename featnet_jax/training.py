@@ -1,0 +1,171 @@
+"""One jitted, pure training step of 3DFeat-Net (Yew & Lee, ECCV 2018, Sec. 4).
+
+``train_step(state, batch, key)``: FPS cluster centres on every cloud of the triplets, a keyed
+random ball query, grouping, the detector (attention + orientation), rotation of the clusters into
+the canonical frame, the descriptor, the loss, gradients, the optax update and the BatchNorm
+running statistics, all in one ``jax.jit``. Batch format: docs/ARCHITECTURE.md "Training batch".
+
+Modes: ``"pretrain"`` (phase 1: no detector, no rotation, uniform attention) and ``"full"``.
+Losses: ``"weak"`` (the paper's alignment triplet loss), ``"pose"`` (pose-supervised contrastive
+loss on corresponding clusters, synthetic data only), ``"weak+pose"`` (sum, the pose term weighted
+by ``config.pose_weight``). With a pose loss, the positive's clusters of a triplet with
+``has_pose`` are centred at the anchor's FPS centres mapped into the positive frame, so that
+cluster k of both corresponds; a cluster whose ball in the positive holds fewer than
+``config.pose_min_points`` points is not used by the pose term, and an empty one is not matched
+by the weak loss.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax.training import train_state
+
+from featnet_jax.config import FeatNetConfig
+from featnet_jax.grouping import ball_query, group_points
+from featnet_jax.loss import alignment_triplet_loss, pose_contrastive_loss
+from featnet_jax.model import FeatNet
+from featnet_jax.sampling import farthest_point_sample
+
+MODES = ("pretrain", "full")
+LOSSES = ("weak", "pose", "weak+pose")
+
+
+class TrainState(train_state.TrainState):
+    """flax TrainState plus the BatchNorm running statistics."""
+
+    batch_stats: Any = None
+
+
+def create_train_state(key: jax.Array, config: FeatNetConfig, tx: optax.GradientTransformation,
+                       num_points: int = 4096) -> TrainState:
+    """Initialise FeatNet variables and the optimiser state.
+
+    Args:
+      key: PRNG key for the parameters.
+      config: model settings.
+      tx: optax optimiser (paper: Adam, learning rate 1e-5).
+      num_points: points per training cloud (the parameters do not depend on it; kept for the
+        contract).
+    """
+    del num_points
+    net = FeatNet(config)
+    dummy = jnp.zeros((1, config.nsample, 3), jnp.float32)
+    variables = jax.jit(lambda k: net.init(k, dummy, False))(key)
+    return TrainState.create(apply_fn=net.apply, params=variables["params"], tx=tx,
+                             batch_stats=variables["batch_stats"])
+
+
+def _clusters(points, centres, key, config):
+    """(N,3), (K,3) -> grouped (K, ns, 3), counts (K,)."""
+    idx, cnt = ball_query(points, centres, config.radius, config.nsample, key=key,
+                          chunk_size=max(config.num_clusters, 1))
+    return group_points(points, centres, idx, config.radius), cnt
+
+
+def _forward(module: FeatNet, grouped, use_detector: bool):
+    """grouped (C, K, ns, 3) -> attention (C, K) or None, orientation or None, desc (C, K, d)."""
+    if not use_detector:
+        return None, None, module.describe(grouped, True)
+    att, ori = module.detect(grouped, True)
+    # rotate each cluster by R(-orientation) into its canonical frame (REFERENCE.md Descriptor)
+    c, s = jnp.cos(ori)[..., None], jnp.sin(ori)[..., None]
+    x, y = grouped[..., 0], grouped[..., 1]
+    canon = jnp.stack([c * x + s * y, -s * x + c * y, grouped[..., 2]], axis=-1)
+    return att, ori, module.describe(canon, True)
+
+
+def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *,
+               config: FeatNetConfig, mode: str = "full", loss: str = "weak"):
+    """One optimisation step on a batch of B triplets.
+
+    Args:
+      state: TrainState.
+      batch: {'anchor', 'positive', 'negative': (B, N, 3) float32 metres,
+        'T_pos_to_anchor': (B, 4, 4), 'has_pose': (B,) bool}; the last two only for pose losses.
+      key: PRNG key (ball-query subsets).
+      config: static settings (radius, nsample, num_clusters = K, margin, pose_*).
+      mode: "pretrain" or "full".
+      loss: "weak", "pose" or "weak+pose".
+
+    Returns:
+      (new state, metrics dict of scalars: loss, d_pos, d_neg, satisfied, attention_mean/std/max,
+      grad_norm, and pose_loss / pose_valid / pose_pos_dist / pose_neg_dist for pose losses).
+    """
+    if mode not in MODES:
+        raise ValueError(f"train_step: mode must be one of {MODES}, got {mode!r}")
+    if loss not in LOSSES:
+        raise ValueError(f"train_step: loss must be one of {LOSSES}, got {loss!r}")
+    use_weak = loss in ("weak", "weak+pose")
+    use_pose = loss in ("pose", "weak+pose")
+    anc = jnp.asarray(batch["anchor"], jnp.float32)
+    pos = jnp.asarray(batch["positive"], jnp.float32)
+    neg = jnp.asarray(batch["negative"], jnp.float32)
+    b = anc.shape[0]
+    k = config.num_clusters
+    clouds = jnp.concatenate([anc, pos, neg], axis=0)        # (3B, N, 3)
+    fps = jax.vmap(lambda p: farthest_point_sample(p, k))(clouds)
+    centres = jnp.take_along_axis(clouds, fps[..., None], axis=1)  # (3B, K, 3)
+    valid = None
+    if use_pose:
+        T = jnp.asarray(batch["T_pos_to_anchor"], jnp.float32)
+        has_pose = jnp.asarray(batch["has_pose"], bool)
+        R, t = T[:, :3, :3], T[:, :3, 3]
+        # anchor-frame centre c -> positive frame: R^T (c - t)
+        mapped = jnp.einsum("bji,bkj->bki", R, centres[:b] - t[:, None, :])
+        pos_centres = jnp.where(has_pose[:, None, None], mapped, centres[b:2 * b])
+        centres = centres.at[b:2 * b].set(pos_centres)
+    keys = jax.random.split(key, 3 * b)
+    grouped, counts = jax.vmap(lambda p, c, kk: _clusters(p, c, kk, config))(clouds, centres,
+                                                                             keys)
+    if use_pose:
+        pos_ok = counts[b:2 * b] >= config.pose_min_points
+        valid = pos_ok & has_pose[:, None]
+    pos_match_mask = counts[b:2 * b] > 0   # empty balls (possible at mapped centres) unmatched
+    use_detector = mode == "full"
+
+    def loss_fn(params):
+        variables = {"params": params, "batch_stats": state.batch_stats}
+        (att, _, desc), upd = state.apply_fn(
+            variables, grouped, use_detector,
+            method=lambda m, g, u: _forward(m, g, u), mutable=["batch_stats"])
+        fa, fp, fn = desc[:b], desc[b:2 * b], desc[2 * b:]
+        total = jnp.float32(0.0)
+        metrics = {}
+        attention = att[:b] if att is not None else None
+        if use_weak:
+            lw, aux = alignment_triplet_loss(fa, fp, fn, attention, config.margin,
+                                             positive_mask=pos_match_mask)
+            total = total + lw
+            metrics.update(weak_loss=lw, **aux)
+        if use_pose:
+            lp, aux = pose_contrastive_loss(fa, fp, centres[:b], valid, config.pose_pos_margin,
+                                            config.pose_neg_margin, config.pose_neg_radius)
+            total = total + config.pose_weight * lp
+            metrics.update(pose_loss=lp, **{f"pose_{n}": v for n, v in aux.items()})
+        if att is not None:
+            metrics.update(attention_mean=jnp.mean(att), attention_std=jnp.std(att),
+                           attention_max=jnp.max(att))
+        return total, (metrics, upd["batch_stats"])
+
+    (total, (metrics, new_bs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    # keep the batch_stats of submodules that did not run (pretrain: the detector)
+    new_bs = {**state.batch_stats, **new_bs}
+    metrics["loss"] = total
+    metrics["grad_norm"] = optax.tree.norm(grads)
+    new_state = state.apply_gradients(grads=grads, batch_stats=new_bs)
+    return new_state, metrics
+
+
+def make_train_step(config: FeatNetConfig, mode: str = "full", loss: str = "weak"):
+    """The jitted step ``(state, batch, key) -> (state, metrics)``; the state is donated."""
+    if mode not in MODES:
+        raise ValueError(f"make_train_step: mode must be one of {MODES}, got {mode!r}")
+    if loss not in LOSSES:
+        raise ValueError(f"make_train_step: loss must be one of {LOSSES}, got {loss!r}")
+    fn = functools.partial(train_step, config=config, mode=mode, loss=loss)
+    return jax.jit(fn, donate_argnums=0)
