@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import ml_collections
 
+from featnet_jax.config import FeatNetConfig
+
 
 def get_base_config() -> ml_collections.ConfigDict:
     """Every field of a training run with the paper's values (shared by all datasets)."""
@@ -21,8 +23,9 @@ def get_base_config() -> ml_collections.ConfigDict:
     c.data_dir = ""               # dataset root (train/, clusters/); --data_dir sets it
     c.seed = 0                    # parameters, data order, augmentations: all from this seed
 
-    # Network (FeatNetConfig fields; the rest keep their defaults, see featnet_jax/config.py).
-    c.model = ml_collections.ConfigDict()
+    # Network: every FeatNetConfig field (featnet_jax/config.py documents them), with the
+    # paper's values; the ones that matter most for training are repeated here.
+    c.model = ml_collections.ConfigDict(FeatNetConfig().to_dict())
     c.model.radius = 2.0          # r, metres (paper Sec. 3.1)
     c.model.nsample = 64          # points per cluster (original code)
     c.model.num_clusters = 512    # K, FPS centres per training cloud (paper Sec. 4)
