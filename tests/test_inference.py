@@ -1,0 +1,185 @@
+"""nms and detect_and_describe: NumPy/cKDTree references and exact properties, random weights."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from featnet_jax.config import FeatNetConfig
+from featnet_jax.errors import PointCloudError
+from featnet_jax.grouping import ball_query, group_points
+from featnet_jax.inference import detect, detect_and_describe, nms
+from featnet_jax.model import FeatNet
+
+CFG = FeatNetConfig(nsample=32, max_keypoints=96, chunk_size=512)
+
+
+def nms_reference(points, scores, radius, k):
+    """Kept iff no stronger point (ties: lower index) among the k nearest within radius."""
+    n = len(points)
+    tree = cKDTree(points.astype(np.float64))
+    dist, nb = tree.query(points.astype(np.float64), k=min(k, n), distance_upper_bound=radius)
+    dist, nb = dist.reshape(n, -1), nb.reshape(n, -1)
+    keep = np.ones(n, bool)
+    for i in range(n):
+        for j in nb[i][np.isfinite(dist[i])]:
+            if j != i and (scores[j] > scores[i] or (scores[j] == scores[i] and j < i)):
+                keep[i] = False
+                break
+    return keep
+
+
+def _cloud(seed, n=2000, extent=10.0):
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(-extent, extent, (n, 3)).astype(np.float32)
+    p[:, 2] *= 0.2
+    return p
+
+
+@pytest.mark.parametrize("n, extent, k, ties, tiling", [
+    (2000, 10.0, 50, False, {}),
+    (3000, 4.0, 8, False, {}),                    # dense: the k-nearest limit matters
+    (1500, 4.0, 50, True, {}),                    # tied scores: broken by index
+    (2500, 6.0, 20, False, dict(block_size=8, window=16, chunk_size=64)),  # many pieces
+    (7, 1.0, 50, False, {}),                      # fewer points than a block
+])
+def test_nms_matches_kdtree_reference(n, extent, k, ties, tiling):
+    rng = np.random.default_rng(n)
+    p = rng.uniform(-extent, extent, (n, 3)).astype(np.float32)
+    s = rng.random(n).astype(np.float32)
+    if ties:
+        s = np.round(s * 4) / 4
+    keep = np.asarray(nms(p, s, 0.5, k, **tiling))
+    ref = nms_reference(p, s, 0.5, k)
+    assert 0 < ref.sum() < n or n < 10
+    np.testing.assert_array_equal(keep, ref)
+
+
+def test_nms_simple_cases():
+    p = np.array([[0, 0, 0], [0.3, 0, 0], [0.7, 0, 0], [5, 5, 5]], np.float32)
+    s = np.array([0.5, 0.9, 0.6, 0.1], np.float32)
+    # 1 suppresses 0 (0.3 m) and 2 (0.4 m); 3 is isolated
+    np.testing.assert_array_equal(nms(p, s, 0.5, 50), [False, True, False, True])
+    # with r = 0.35 m, point 2 (0.4 m from 1) survives
+    np.testing.assert_array_equal(nms(p, s, 0.35, 50), [False, True, True, True])
+    # equal scores: the lower index wins
+    np.testing.assert_array_equal(nms(p, np.ones(4, np.float32), 0.5, 50),
+                                  [True, False, False, True])
+
+
+@pytest.fixture(scope="module")
+def variables():
+    net = FeatNet(CFG)
+    x = jnp.asarray(_cloud(99, 31 * 64).reshape(31, 64, 3)) / 5.0
+    v = net.init(jax.random.PRNGKey(1), x[:, :CFG.nsample], False)
+    # non-trivial running statistics, so that folding BatchNorm into Dense is really tested
+    _, upd = net.apply(v, x[:, :CFG.nsample], True, mutable=["batch_stats"])
+    return {"params": v["params"], "batch_stats": upd["batch_stats"]}
+
+
+@pytest.fixture(scope="module")
+def cloud_and_features(variables):
+    p = _cloud(0)
+    return p, detect_and_describe(variables, p, config=CFG)
+
+
+def test_detector_matches_model(variables):
+    p = _cloud(1, 700)
+    att, ori = detect(variables, p, config=CFG)
+    idx, _ = ball_query(p, p, CFG.radius, CFG.nsample)
+    ref_att, ref_ori = FeatNet(CFG).apply(variables, group_points(p, p, idx, CFG.radius), False,
+                                          method=FeatNet.detect)
+    np.testing.assert_allclose(att, ref_att, rtol=1e-4, atol=1e-5)
+    dori = np.angle(np.exp(1j * (np.asarray(ori) - np.asarray(ref_ori))))
+    assert np.abs(dori).max() < 1e-3
+
+
+def test_features_properties(variables, cloud_and_features):
+    p, f = cloud_and_features
+    m, d = CFG.max_keypoints, CFG.descriptor_dim
+    assert f.keypoints.shape == (m, 3) and f.descriptors.shape == (m, d)
+    assert f.scores.shape == f.orientations.shape == f.mask.shape == (m,)
+    nv = int(f.num_valid)
+    assert 0 < nv <= m
+    np.testing.assert_array_equal(f.mask, np.arange(m) < nv)
+    valid = np.asarray(f.mask)
+    norms = np.linalg.norm(f.descriptors, axis=1)
+    np.testing.assert_allclose(norms[valid], 1.0, atol=1e-5)
+    assert (norms[~valid] == 0).all() and (np.asarray(f.scores)[~valid] == 0).all()
+    s = np.asarray(f.scores)[valid]
+    assert (np.diff(s) <= 0).all()
+    # keypoints are input points
+    dist, _ = cKDTree(p).query(np.asarray(f.keypoints)[valid])
+    assert (dist == 0).all()
+    # NMS respected: no two valid keypoints closer than r_nms
+    kp = np.asarray(f.keypoints)[valid]
+    pair = cKDTree(kp).query_pairs(CFG.nms_radius)
+    assert not pair
+
+
+def test_matches_numpy_pipeline(variables, cloud_and_features):
+    """Keypoints, scores, orientations and descriptors equal an independent NumPy pipeline."""
+    p, f = cloud_and_features
+    att, ori = (np.asarray(a) for a in detect(variables, p, config=CFG))
+    keep = nms_reference(p, att, CFG.nms_radius, CFG.nms_neighbors)
+    cand = np.flatnonzero(keep & (att >= CFG.beta * att.max()))
+    sel = cand[np.argsort(-att[cand], kind="stable")][:CFG.max_keypoints]
+    nv = int(f.num_valid)
+    assert nv == len(sel)
+    np.testing.assert_array_equal(np.asarray(f.keypoints)[:nv], p[sel])
+    np.testing.assert_allclose(np.asarray(f.scores)[:nv], att[sel], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(f.orientations)[:nv], ori[sel], rtol=1e-6)
+    idx, _ = ball_query(p, p[sel], CFG.radius, CFG.nsample)
+    g = group_points(p, p[sel], idx, CFG.radius, angles=jnp.asarray(ori[sel]))
+    desc = FeatNet(CFG).apply(variables, g, False, method=FeatNet.describe)
+    np.testing.assert_allclose(np.asarray(f.descriptors)[:nv], desc, atol=2e-5)
+
+
+def test_vmap_and_jit_equal_single_calls(variables):
+    clouds = np.stack([_cloud(2, 800), _cloud(3, 800)])
+    batched = jax.vmap(lambda q: detect_and_describe(variables, q, config=CFG))(clouds)
+    jitted = jax.jit(lambda v, q: detect_and_describe(v, q, config=CFG))
+    assert batched.descriptors.shape == (2, CFG.max_keypoints, CFG.descriptor_dim)
+    for i in range(2):
+        single = jitted(variables, clouds[i])
+        np.testing.assert_array_equal(batched.num_valid[i], single.num_valid)
+        np.testing.assert_array_equal(batched.keypoints[i], single.keypoints)
+        np.testing.assert_allclose(batched.scores[i], single.scores, rtol=1e-5)
+        np.testing.assert_allclose(batched.descriptors[i], single.descriptors, atol=1e-5)
+
+
+def test_key_deterministic_and_changes_subsets(variables):
+    cfg = CFG.replace(nsample=8)   # balls hold more than 8 points: the subset matters
+    p = _cloud(4, 1000, extent=5.0)
+    k1, k2 = jax.random.PRNGKey(0), jax.random.PRNGKey(1)
+    a = detect_and_describe(variables, p, k1, cfg)
+    b = detect_and_describe(variables, p, k1, cfg)
+    c = detect_and_describe(variables, p, k2, cfg)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a.scores, c.scores)
+
+
+def test_fewer_keypoints_than_m(variables):
+    cfg = CFG.replace(max_keypoints=128)
+    p = _cloud(5, 100, extent=1.0)             # 100 points, NMS leaves only a few
+    f = detect_and_describe(variables, p, config=cfg)
+    nv = int(f.num_valid)
+    assert 0 < nv < 100
+    np.testing.assert_array_equal(f.mask, np.arange(128) < nv)
+    assert (np.asarray(f.keypoints)[nv:] == 0).all()
+    assert (np.asarray(f.descriptors)[nv:] == 0).all()
+    # beta = 1 keeps only the global maximum
+    f1 = detect_and_describe(variables, p, config=cfg.replace(beta=1.0))
+    assert int(f1.num_valid) == 1
+
+
+def test_bad_input_errors(variables):
+    with pytest.raises(PointCloudError, match="30 points, fewer than the 64"):
+        detect_and_describe(variables, _cloud(6, 30), config=CFG)
+    with pytest.raises(PointCloudError, match=r"\(N, 3\)"):
+        detect_and_describe(variables, np.zeros((100, 2), np.float32), config=CFG)
+    bad = _cloud(7, 200)
+    bad[[3, 9]] = np.nan
+    with pytest.raises(PointCloudError, match="2 of 200 points are NaN or Inf"):
+        detect_and_describe(variables, bad, config=CFG)
