@@ -248,3 +248,21 @@ def results_markdown(results: Mapping[str, Mapping[str, Any]], title: str,
               f"{OVERLAP_RADIUS} m of the warped cloud 2, the share whose nearest descriptor in "
               "cloud 2 lies within 1 m of its true position. No ICP.", ""]
     return "\n".join(lines)
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` with NaN/Inf floats replaced by None and NumPy scalars/arrays by Python values, so
+    that ``json.dump`` writes valid JSON."""
+    if isinstance(obj, Mapping):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
