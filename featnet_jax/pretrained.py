@@ -1,0 +1,214 @@
+"""Saving and loading FeatNet weights (``{'params', 'batch_stats'}``) with their config.
+
+A weights directory holds
+
+* ``default.msgpack``: ``flax.serialization.to_bytes({'params': ..., 'batch_stats': ...})``;
+* ``default_config.json``: ``{"config": FeatNetConfig fields, "metadata": {...}}`` (a flat
+  dict of FeatNetConfig fields is accepted too).
+
+The package ships its default weights in ``featnet_jax/weights/`` (:func:`load_default`).
+:func:`load_variables` also reads the Orbax checkpoints of a training run (a workdir, its
+``checkpoints/`` or a phase/step folder) through ``featnet_jax.checkpointing.restore_variables``.
+Problems raise :class:`featnet_jax.errors.CheckpointError` naming the path and the problem.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from featnet_jax.config import FeatNetConfig
+from featnet_jax.errors import CheckpointError
+
+WEIGHTS_FILE = "default.msgpack"
+CONFIG_FILE = "default_config.json"
+DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+
+
+def _plain(tree: Any, leaf=np.asarray) -> Any:
+    """FrozenDict / nested mappings of arrays -> nested dicts of ``leaf(array)``."""
+    tree = serialization.to_state_dict(tree)
+    if isinstance(tree, dict):
+        return {str(k): _plain(v, leaf) for k, v in tree.items()}
+    return leaf(tree)
+
+
+def save_variables(directory: str | os.PathLike, variables: Any, config: FeatNetConfig,
+                   metadata: dict[str, Any] | None = None) -> Path:
+    """Write ``default.msgpack`` and ``default_config.json`` into ``directory`` (created).
+
+    Args:
+      directory: output folder.
+      variables: ``{'params': ..., 'batch_stats': ...}`` (dicts or FrozenDicts of arrays);
+        ``batch_stats`` may be absent (saved as empty).
+      config: the :class:`FeatNetConfig` the variables belong to.
+      metadata: optional JSON-serialisable dict (e.g. training run, step, validation FPR@95).
+
+    Returns:
+      The directory path.
+    """
+    directory = Path(directory)
+    if "params" not in variables:
+        raise CheckpointError(f"{directory}: variables to save lack 'params' "
+                              f"(got keys {sorted(variables)})")
+    tree = {"params": _plain(variables["params"]),
+            "batch_stats": _plain(variables.get("batch_stats", {}))}
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / WEIGHTS_FILE).write_bytes(serialization.to_bytes(tree))
+    doc = {"config": config.to_dict(), "metadata": dict(metadata or {})}
+    (directory / CONFIG_FILE).write_text(json.dumps(doc, indent=2, sort_keys=True, default=str)
+                                         + "\n")
+    return directory
+
+
+def _read_config(path: Path) -> FeatNetConfig:
+    if not path.is_file():
+        raise CheckpointError(f"{path}: config file not found (the weights need their "
+                              f"{CONFIG_FILE} beside them)")
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{path}: corrupt config file, not valid JSON ({e})") from None
+    if not isinstance(doc, dict):
+        raise CheckpointError(f"{path}: config file must hold a JSON object")
+    fields = doc.get("config", doc) if isinstance(doc.get("config"), dict) else {
+        k: v for k, v in doc.items() if k != "metadata"}
+    try:
+        return FeatNetConfig.from_dict(fields)
+    except (ValueError, TypeError) as e:
+        raise CheckpointError(f"{path}: invalid FeatNetConfig ({e})") from None
+
+
+def read_metadata(directory: str | os.PathLike) -> dict[str, Any]:
+    """The ``metadata`` dict saved by :func:`save_variables` (``{}`` when none)."""
+    path = Path(directory)
+    path = path / CONFIG_FILE if path.is_dir() else path.with_name(
+        path.stem + "_config.json")
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{path}: cannot read the config/metadata file ({e})") from None
+    return dict(doc.get("metadata", {})) if isinstance(doc, dict) else {}
+
+
+def _read_msgpack(path: Path) -> dict[str, Any]:
+    try:
+        tree = serialization.msgpack_restore(path.read_bytes())
+    except OSError as e:
+        raise CheckpointError(f"{path}: cannot read the weights file ({e.strerror})") from None
+    except Exception as e:  # msgpack raises several unrelated exception types
+        raise CheckpointError(f"{path}: corrupt weights file, not a valid flax msgpack "
+                              f"({type(e).__name__}: {e})") from None
+    if not isinstance(tree, dict) or not isinstance(tree.get("params"), dict):
+        raise CheckpointError(f"{path}: weights file does not hold a {{'params', "
+                              f"'batch_stats'}} dict")
+    return {"params": tree["params"], "batch_stats": tree.get("batch_stats") or {}}
+
+
+def check_variables(variables: dict[str, Any], config: FeatNetConfig, source: str) -> None:
+    """Raise CheckpointError if ``variables`` do not fit ``FeatNet(config)`` (names/shapes).
+
+    Uses ``jax.eval_shape`` of the model's ``init`` (no computation).
+    """
+    from featnet_jax.model import FeatNet  # local: keeps this module light to import
+
+    dummy = jax.ShapeDtypeStruct((1, config.nsample, 3), jnp.float32)
+    expected = jax.eval_shape(lambda x: FeatNet(config).init(jax.random.key(0), x, False),
+                              dummy)
+    exp = {jax.tree_util.keystr(p): tuple(v.shape)
+           for p, v in jax.tree_util.tree_leaves_with_path(_plain(expected, leaf=lambda x: x))}
+    got = {jax.tree_util.keystr(p): tuple(np.shape(v))
+           for p, v in jax.tree_util.tree_leaves_with_path(variables)}
+    missing = sorted(set(exp) - set(got))
+    unexpected = sorted(set(got) - set(exp))
+    wrong = sorted(k for k in set(exp) & set(got) if exp[k] != got[k])
+    if missing or unexpected or wrong:
+        parts = []
+        if missing:
+            parts.append(f"missing {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+        if unexpected:
+            parts.append(f"unexpected {unexpected[:5]}{' ...' if len(unexpected) > 5 else ''}")
+        if wrong:
+            parts.append("wrong shapes " + ", ".join(f"{k}: {got[k]} != {exp[k]}"
+                                                     for k in wrong[:5]))
+        raise CheckpointError(f"{source}: weights do not match the model of its config ("
+                              + "; ".join(parts) + ")")
+
+
+def load_variables(path: str | os.PathLike, check: bool = True
+                   ) -> tuple[dict[str, Any], FeatNetConfig]:
+    """Load weights and their config.
+
+    Args:
+      path: a weights directory (with ``default.msgpack`` + ``default_config.json``), a
+        ``.msgpack`` file (its config is ``<stem>_config.json`` beside it), or an Orbax
+        checkpoint folder of a training run (read by ``featnet_jax.checkpointing``).
+      check: verify that names and shapes fit ``FeatNet(config)``.
+
+    Returns:
+      ``(variables, config)``: ``{'params': ..., 'batch_stats': ...}`` as nested dicts of
+      ``jnp`` arrays, and the :class:`FeatNetConfig`.
+
+    Raises:
+      CheckpointError: missing, corrupt or mismatched files.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: weights not found (no such file or directory)")
+    if path.is_dir():
+        if not (path / WEIGHTS_FILE).is_file():
+            return _load_training_checkpoint(path, check)
+        weights, cfg_path = path / WEIGHTS_FILE, path / CONFIG_FILE
+    else:
+        if path.suffix != ".msgpack":
+            raise CheckpointError(f"{path}: not a weights file (expected a .msgpack file or a "
+                                  "weights / checkpoint directory)")
+        weights, cfg_path = path, path.with_name(path.stem + "_config.json")
+    config = _read_config(cfg_path)
+    variables = _read_msgpack(weights)
+    if check:
+        check_variables(variables, config, str(weights))
+    return jax.tree_util.tree_map(jnp.asarray, variables), config
+
+
+def _load_training_checkpoint(path: Path, check: bool):
+    try:
+        checkpointing = importlib.import_module("featnet_jax.checkpointing")
+    except ImportError:
+        checkpointing = None
+    if checkpointing is None or not hasattr(checkpointing, "restore_variables"):
+        raise CheckpointError(f"{path}: no {WEIGHTS_FILE} in this directory (and training "
+                              "checkpoints cannot be read here)")
+    try:
+        variables, config = checkpointing.restore_variables(path)
+    except CheckpointError as e:
+        raise CheckpointError(f"{path}: no {WEIGHTS_FILE} here, and not a training "
+                              f"checkpoint either: {e}") from None
+    except Exception as e:  # Orbax / msgpack errors of a damaged checkpoint
+        raise CheckpointError(f"{path}: unreadable training checkpoint "
+                              f"({type(e).__name__}: {e})") from None
+    variables = {"params": _plain(variables["params"]),
+                 "batch_stats": _plain(variables.get("batch_stats", {}))}
+    if check:
+        check_variables(variables, config, str(path))
+    return jax.tree_util.tree_map(jnp.asarray, variables), config
+
+
+def load_default(check: bool = True) -> tuple[dict[str, Any], FeatNetConfig]:
+    """The pretrained weights shipped in ``featnet_jax/weights/`` -> ``(variables, config)``."""
+    if not (DEFAULT_WEIGHTS_DIR / WEIGHTS_FILE).is_file():
+        raise CheckpointError(
+            f"{DEFAULT_WEIGHTS_DIR}: no pretrained weights shipped ({WEIGHTS_FILE} missing); "
+            "train a model (python -m experiments.train) and pass its folder as the weights")
+    return load_variables(DEFAULT_WEIGHTS_DIR, check=check)
+
+
+__all__ = ["save_variables", "load_variables", "load_default", "read_metadata",
+           "check_variables", "WEIGHTS_FILE", "CONFIG_FILE", "DEFAULT_WEIGHTS_DIR"]
