@@ -12,8 +12,9 @@ residuals per coordinate) inside a ``lax.while_loop``. The sequential adaptive r
 exactly: within a batch, a running maximum of the inlier counts gives, for every hypothesis, the
 ``N`` a sequential RANSAC would have had after it, and the loop stops at the first hypothesis
 whose 1-based index reaches its ``N``; hypotheses after that point in the batch are discarded.
-So the reported ``iterations`` and the chosen model are those of a sequential RANSAC reading the
-same stream of samples; only the batch size (which changes the random stream) affects results.
+The sample of hypothesis ``i`` is row ``i`` of one stream of uniforms drawn from ``key``, so the reported ``iterations``,
+the chosen model and the result are exactly those of a sequential RANSAC (``batch_size`` 1)
+reading the same stream of samples, whatever the batch size.
 Every drawn sample counts as an iteration, degenerate ones included.
 
 Minimal-sample fit: a closed-form least-squares rotation for three points (the two triangles'
@@ -258,8 +259,8 @@ def ransac(src: jax.Array, dst: jax.Array, key: jax.Array, mask: jax.Array | Non
     Args:
       src: (C, 3) float32, source points, metres.
       dst: (C, 3) float32, corresponding target points, metres.
-      key: a ``jax.random`` key; results are a deterministic function of (inputs, key,
-        config.batch_size).
+      key: a ``jax.random`` key; results are a deterministic function of (inputs, key) and do
+        not depend on ``config.batch_size``.
       mask: (C,) bool or None; correspondences where False are never sampled nor counted.
       config: :class:`RansacConfig` (static): threshold 1.0 m, confidence 0.99, iterations
         in [10, 10,000], batch_size hypotheses per vectorised batch.
@@ -283,12 +284,17 @@ def ransac(src: jax.Array, dst: jax.Array, key: jax.Array, mask: jax.Array | Non
     sxyz = (src[:, 0], src[:, 1], src[:, 2])
     dxyz = (dst[:, 0], dst[:, 1], dst[:, 2])
 
-    def sample(k):
-        """(B,) x 3 distinct indices into the valid correspondences (one uniform draw)."""
-        u = jax.random.uniform(k, (3, B), jnp.float32)
+    # The whole stream of uniforms up front: hypothesis i uses u_all[i] (padded by one batch).
+    u_all = jnp.concatenate([jax.random.uniform(key, (config.max_iterations, 3), jnp.float32),
+                             jnp.zeros((B, 3), jnp.float32)])
+
+    def sample(first):
+        """(B,) x 3 distinct indices into the valid correspondences for hypotheses
+        ``first, ..., first + B - 1``; hypothesis i's sample depends on (key, i) only."""
+        u = jax.lax.dynamic_slice(u_all, (first, 0), (B, 3)).T
         nf = n_valid.astype(jnp.float32)
 
-        def draw(ui, m):  # uniform integer in [0, m)
+        def draw(ui, m):  # uniform integer in [0, n_valid - m)
             return jnp.minimum((ui * jnp.maximum(nf - m, 1.0)).astype(jnp.int32),
                                jnp.maximum(n_valid - m - 1, 0))
 
@@ -306,7 +312,7 @@ def ransac(src: jax.Array, dst: jax.Array, key: jax.Array, mask: jax.Array | Non
 
     def body(state):
         it, batch, best_count, best_R, best_t, _ = state
-        ia, ib, ic = sample(jax.random.fold_in(key, batch))
+        ia, ib, ic = sample(batch * B)
         R, t, degenerate = _fit_minimal(pts(sxyz, ia), pts(sxyz, ib), pts(sxyz, ic),
                                         pts(dxyz, ia), pts(dxyz, ib), pts(dxyz, ic))
         counts = jnp.where(degenerate, -1, _count_inliers(R, t, sxyz, dxyz, mask, thr2))

@@ -178,6 +178,18 @@ def test_ransac_iterations_follow_sequential_rule_across_batches(batch_size):
     assert int(ransac(src, dst, jax.random.key(3), config=cfg).iterations) == 25
 
 
+def test_batched_ransac_equals_sequential_ransac():
+    """Hypothesis i's sample depends only on (key, i); batching must not change the outcome:
+    batch_size 1 is a plain sequential RANSAC with the adaptive stop after every hypothesis."""
+    rng = np.random.default_rng(12)
+    src, dst, _, _ = _problem(rng, C=1024, outlier_ratio=0.75, noise=0.4)  # counts vary
+    seq = ransac(src, dst, jax.random.key(11), config=RansacConfig(batch_size=1))
+    bat = ransac(src, dst, jax.random.key(11))
+    assert int(seq.iterations) > RansacConfig().batch_size // 10  # a non-trivial adaptive stop
+    for x, y in zip(seq, bat):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 def test_ransac_deterministic_for_a_key():
     rng = np.random.default_rng(8)
     src, dst, _, _ = _problem(rng, C=1024, outlier_ratio=0.8, noise=0.2)
