@@ -27,8 +27,6 @@ Exit status: 0 on success, 2 with a one-line message for bad input or when regis
 from __future__ import annotations
 
 import json
-import os
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -159,8 +157,6 @@ def _print_summary(res, src, tgt) -> None:
         print(f"  error vs ground truth: RTE {res['rte_m']:.3f} m, RRE {res['rre_deg']:.3f} deg "
               f"({'success' if ok else 'FAILED'}: RTE < 2 m and RRE < 5 deg)")
     print(f"  total {sum(t.values()):.2f} s (weights {t['load_weights']:.2f} s)")
-    if not res["success"]:
-        print(f"registration failed: {res['failure']}", file=sys.stderr)
 
 
 if __name__ == "__main__":

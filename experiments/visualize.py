@@ -25,6 +25,9 @@ flags.DEFINE_string("checkpoint", None, "Weights (.msgpack / weights folder / tr
 flags.DEFINE_float("nms_radius", None, "r_nms, metres (default from the weights' config).")
 flags.DEFINE_float("beta", None, "Attention threshold beta (default from the config).")
 flags.DEFINE_integer("max_keypoints", None, "Keypoints M (default 1024).")
+flags.DEFINE_integer("num_points", 0, "Randomly downsample the cloud to this many points first "
+                     "(0: all points).")
+flags.DEFINE_integer("seed", 0, "Seed of the downsampling.")
 flags.DEFINE_string("save_attention", None, "Also save the attention of every point (.npy, (N,)).")
 
 
@@ -45,6 +48,9 @@ def main(argv):
     variables, config, wname = protocol.load_model(FLAGS.checkpoint)
     config = protocol.inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints)
     points = protocol.load_cloud(FLAGS.cloud, FLAGS.cols, config.min_points)
+    if FLAGS.num_points:
+        rng = np.random.default_rng(FLAGS.seed)
+        points = points[rng.permutation(len(points))[:FLAGS.num_points]]
     attention = np.asarray(protocol.point_attention(variables, points, config))
     f = jax.block_until_ready(detect_and_describe(variables, points, config=config))
     kp = np.asarray(f.keypoints)[np.asarray(f.mask)]

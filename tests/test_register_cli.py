@@ -1,0 +1,187 @@
+"""experiments.register end to end (subprocess): demo, files, outputs, and the error paths."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLE = REPO.parent / "shared" / "data" / "3dfeatnet_example"
+SMALL = ["--max_keypoints=64", "--ransac_max_iterations=1000"]
+
+
+CACHE = {}
+
+
+def run_cli(module: str, *args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    """``python -m experiments.<module>``; a compilation cache shared by this session's runs."""
+    e = dict(os.environ, JAX_PLATFORMS="cpu", **CACHE)
+    e.update(env or {})
+    return subprocess.run([sys.executable, "-m", f"experiments.{module}", *args], cwd=REPO,
+                          capture_output=True, text=True, timeout=900, env=e)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _compilation_cache(tmp_path_factory):
+    CACHE.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ.get(
+        "JAX_COMPILATION_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "jax_cache")))
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> str:
+    """Randomly initialised FeatNet variables saved with pretrained.save_variables."""
+    import jax
+    import jax.numpy as jnp
+
+    from featnet_jax import pretrained
+    from featnet_jax.config import FeatNetConfig
+    from featnet_jax.model import FeatNet
+
+    cfg = FeatNetConfig()
+    v = FeatNet(cfg).init(jax.random.PRNGKey(0), jnp.zeros((1, 8, cfg.nsample, 3)), False)
+    d = tmp_path_factory.mktemp("weights")
+    pretrained.save_variables(d, v, cfg)
+    return str(d)
+
+
+@pytest.fixture(scope="module")
+def clouds(tmp_path_factory):
+    """A small street cloud (6 columns, 2,048 points) and its copy shifted by t = (4, -3, 0.5):
+    without rotation every cluster is the same, so registration must recover t exactly."""
+    from featnet_jax.evaluation.protocol import _fallback_demo_pair
+
+    d = tmp_path_factory.mktemp("clouds")
+    c1, _, _ = _fallback_demo_pair(3)
+    c1 = c1[np.linalg.norm(c1, axis=1) < 12.0][:2048]
+    t = np.array([4.0, -3.0, 0.5], np.float32)
+    src = np.c_[c1, np.zeros_like(c1)].astype(np.float32)
+    tgt = src.copy()
+    tgt[:, :3] += t
+    src.tofile(d / "src.bin")
+    tgt.tofile(d / "tgt.bin")
+    return d, t
+
+
+def test_register_files_outputs(checkpoint, clouds, tmp_path):
+    d, t = clouds
+    out, feat, viz = tmp_path / "r.json", tmp_path / "feat", tmp_path / "viz.png"
+    r = run_cli("register", f"--src={d / 'src.bin'}", f"--tgt={d / 'tgt.bin'}",
+                f"--checkpoint={checkpoint}", f"--output={out}", f"--save_features={feat}",
+                f"--viz={viz}", "--icp", *SMALL)
+    assert r.returncode == 0, r.stderr
+    assert "transform (source -> target frame)" in r.stdout and "keypoints" in r.stdout
+    res = json.loads(out.read_text())
+    T = np.array(res["transform"])
+    np.testing.assert_allclose(T[:3, 3], t, atol=0.05)
+    np.testing.assert_allclose(T[:3, :3], np.eye(3), atol=0.01)
+    assert res["success"] and res["keypoints_src"] <= 64 and res["num_inliers"] >= 3
+    assert set(res["timing_s"]) >= {"features_src", "features_tgt", "ransac", "icp"}
+    f_src = np.fromfile(feat / "src.bin", np.float32).reshape(-1, 35)   # x y z f_1..f_32
+    f_tgt = np.fromfile(feat / "tgt.bin", np.float32).reshape(-1, 35)
+    assert len(f_src) == res["keypoints_src"]
+    np.testing.assert_allclose(np.linalg.norm(f_src[:, 3:], axis=1), 1.0, atol=1e-4)
+    pts = np.fromfile(d / "src.bin", np.float32).reshape(-1, 6)[:, :3]
+    assert np.isin(f_src[:, :3].view("V12"), pts.view("V12")).all()   # keypoints are points
+    np.testing.assert_allclose(f_tgt[:, 3:], f_src[:, 3:], atol=1e-4)  # translation invariant
+    assert viz.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_register_demo(checkpoint):
+    r = run_cli("register", "--demo", f"--checkpoint={checkpoint}", "--num_points=2048", *SMALL)
+    assert r.returncode in (0, 2), r.stderr
+    assert "error vs ground truth: RTE" in r.stdout
+    if r.returncode == 2:   # random weights may fail; then the message says why
+        assert "error:" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_register_failure_exit_code(checkpoint, clouds, tmp_path):
+    """A source cloud packed into 20 cm yields a handful of keypoints at one spot: registration
+    fails with exit status 2 and a one-line message, and --output still records the failure."""
+    d, _ = clouds
+    src = tmp_path / "blob.bin"
+    blob = np.random.default_rng(0).uniform(0, 0.2, size=(2048, 3))
+    np.c_[blob, np.zeros_like(blob)].astype(np.float32).tofile(src)
+    out = tmp_path / "r.json"
+    r = run_cli("register", f"--src={src}", f"--tgt={d / 'tgt.bin'}", f"--output={out}",
+                f"--checkpoint={checkpoint}", *SMALL)
+    assert r.returncode == 2
+    assert r.stderr.startswith("error: RANSAC found no model") or \
+        r.stderr.startswith("error: too few keypoints")
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    res = json.loads(out.read_text())
+    assert not res["success"] and res["failure"] in r.stderr
+
+
+ERROR_DRIVER = """
+import json, sys
+from absl import flags
+import experiments.register as R
+from featnet_jax.errors import UserError
+out = []
+for argv in json.loads(sys.argv[1]):
+    flags.FLAGS.unparse_flags()
+    flags.FLAGS(["register"] + argv)
+    try:
+        R.main(["register"])
+        out.append([0, ""])
+    except UserError as e:
+        out.append([2, str(e)])
+print("RESULT " + json.dumps(out))
+"""
+
+
+def test_register_bad_input(checkpoint, clouds, tmp_path):
+    """Every user error is a UserError whose message names the file and the problem (main() of
+    the CLI called with parsed flags, all cases in one process; run_main turns it into exit
+    status 2, see test_register_failure_exit_code)."""
+    d, _ = clouds
+    tgt, ck = str(d / "tgt.bin"), f"--checkpoint={checkpoint}"
+    bytes_ = tmp_path / "x.bin"            # 1,001 x 3 floats: 12,012 bytes fit 3 columns only
+    np.zeros((1001, 3), np.float32).tofile(bytes_)
+    nan = tmp_path / "nan.bin"
+    np.full((500, 6), np.nan, np.float32).tofile(nan)
+    empty = tmp_path / "empty.bin"
+    empty.write_bytes(b"")
+    cases = {
+        "missing": ([f"--src={tmp_path / 'nope.bin'}", f"--tgt={tgt}", ck],
+                    ["nope.bin", "no such file"]),
+        "bytes": ([f"--src={bytes_}", f"--tgt={tgt}", "--cols=4", ck],
+                  ["x.bin", "[3]", "--cols"]),
+        "nan": ([f"--src={nan}", f"--tgt={tgt}", ck], ["nan.bin", "valid (finite) points"]),
+        "empty": ([f"--src={empty}", f"--tgt={tgt}", ck], ["empty.bin", "empty"]),
+        "checkpoint": ([f"--src={tgt}", f"--tgt={tgt}",
+                        f"--checkpoint={tmp_path / 'none.msgpack'}"],
+                       ["none.msgpack", "no such checkpoint"]),
+        "noargs": ([ck], ["--src"]),
+        "settings": ([f"--src={tgt}", f"--tgt={tgt}", "--ransac_threshold=-1", ck],
+                     ["threshold"]),
+    }
+    r = subprocess.run([sys.executable, "-c", ERROR_DRIVER,
+                        json.dumps([a for a, _ in cases.values()])], cwd=REPO,
+                       capture_output=True, text=True, timeout=600,
+                       env=dict(os.environ, JAX_PLATFORMS="cpu", **CACHE))
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout.split("RESULT ")[-1])
+    for (name, (_, expect)), (code, msg) in zip(cases.items(), res):
+        assert code == 2, name
+        for e in expect:
+            assert e in msg, (name, msg)
+    assert "removed 500 of 500 points with NaN/Inf" in r.stderr     # the warning
+
+
+def test_register_example_pair(checkpoint, tmp_path):
+    if not (EXAMPLE / "oxford_270.bin").is_file():
+        pytest.skip(f"{EXAMPLE} not present (the real Oxford example pair)")
+    out = tmp_path / "r.json"
+    r = run_cli("register", f"--src={EXAMPLE / 'oxford_456.bin'}",
+                f"--tgt={EXAMPLE / 'oxford_270.bin'}", f"--checkpoint={checkpoint}",
+                "--num_points=2048", f"--output={out}", *SMALL)
+    assert r.returncode in (0, 2), r.stderr
+    res = json.loads(out.read_text())
+    assert res["keypoints_src"] > 3 and res["putative_matches"] == res["keypoints_src"]
+    assert (r.returncode == 0) == res["success"]
