@@ -71,7 +71,13 @@ def rte(T_est: np.ndarray, T_gt: np.ndarray) -> float:
 
 
 def rre_deg(T_est: np.ndarray, T_gt: np.ndarray) -> float:
-    """Relative rotation error ``arccos((trace(R_gt^T R_est) - 1) / 2)``, degrees."""
-    R = np.asarray(T_gt)[:3, :3].T @ np.asarray(T_est)[:3, :3]
-    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    return float(np.degrees(np.arccos(c)))
+    """Relative rotation error, degrees: the angle of ``R_gt^T R_est``.
+
+    Equal to ``arccos((trace(R_gt^T R_est) - 1) / 2)`` (the paper's definition), computed as
+    ``atan2(||axis||, (trace - 1) / 2)`` from the skew part so that small angles stay exact in
+    float32 (arccos loses everything below ~0.03 deg).
+    """
+    R = np.asarray(T_gt, dtype=np.float64)[:3, :3].T @ np.asarray(T_est, dtype=np.float64)[:3, :3]
+    cos = (np.trace(R) - 1.0) / 2.0
+    sin = 0.5 * np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return float(np.degrees(np.arctan2(sin, cos)))
