@@ -32,7 +32,7 @@ from featnet_jax.features import Features
 from featnet_jax.grouping import ball_query, group_points
 from featnet_jax.model import FeatNet
 
-__all__ = ["nms", "detect_and_describe", "detect"]
+__all__ = ["nms", "detect_and_describe", "detect", "ball_query_pruned"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -135,6 +135,150 @@ def nms(points: jax.Array, scores: jax.Array, radius: float, num_neighbors: int 
 
 
 # ----------------------------------------------------------------------------------------------
+# Ball query with spatial pruning (same result as grouping.ball_query)
+# ----------------------------------------------------------------------------------------------
+
+_XBITS = 24          # x quantisation of the sort key: row * 2**25 + x_q, x_q < 2**24 + 1
+
+
+def _row_keys(xyz, ymin, row_h, xmin, xq, max_rows):
+    row = jnp.clip(jnp.floor((xyz[:, 1] - ymin) / row_h), 0, max_rows - 1).astype(jnp.int32)
+    xk = jnp.clip(jnp.floor((xyz[:, 0] - xmin) / xq), 0, 2 ** _XBITS).astype(jnp.int32)
+    return row, row * (2 ** (_XBITS + 1)) + xk
+
+
+def _ball_query_pruned(points, centres, radius, nsample, capacity, block_size, max_rows,
+                       group_size):
+    """First ``nsample`` in-radius points (index order) of each centre, like
+    :func:`featnet_jax.grouping.ball_query` without a key, comparing each centre only with
+    candidate points near it.
+
+    Points and centres are sorted by (row, x), rows being strips of height >= r along y; a block
+    of up to ``block_size`` centres of one row needs only the points of the rows above, at and
+    below it whose x lies within r of the block: three contiguous runs of the sorted points,
+    ``capacity`` candidates in all, put in index order by one sort per block. Returns
+    (indices (M, nsample), counts (M,), overflow ()): where some block has more candidates than
+    ``capacity``, ``overflow`` is True and the result is invalid (the caller falls back).
+    """
+    n, m = points.shape[0], centres.shape[0]
+    b, cap, rmax = block_size, capacity, max_rows
+    r = jnp.asarray(radius, jnp.float32)
+    r2 = r * r
+    both = jnp.concatenate([points, centres])
+    lo_xyz, hi_xyz = jnp.min(both, axis=0), jnp.max(both, axis=0)
+    row_h = jnp.maximum(r, (hi_xyz[1] - lo_xyz[1]) / (rmax - 1)) * (1 + 1e-6)
+    xq = jnp.maximum((hi_xyz[0] - lo_xyz[0]) / 2 ** _XBITS, 1e-30)
+    _, pkey = _row_keys(points, lo_xyz[1], row_h, lo_xyz[0], xq, rmax)
+    crow, ckey = _row_keys(centres, lo_xyz[1], row_h, lo_xyz[0], xq, rmax)
+    porder = jnp.argsort(pkey, stable=True).astype(jnp.int32)
+    pkey_s = pkey[porder]
+    corder = jnp.argsort(ckey, stable=True).astype(jnp.int32)
+    crow_s = crow[corder]
+    # blocks of up to b centres that never straddle two rows
+    rows = jnp.arange(rmax + 1, dtype=jnp.int32)
+    rstart = jnp.searchsorted(crow_s, rows, side="left").astype(jnp.int32)
+    nblk_row = (rstart[1:] - rstart[:-1] + b - 1) // b
+    blk_off = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(nblk_row)[:-1]])
+    t = jnp.arange(m, dtype=jnp.int32)
+    pos_in_row = t - rstart[crow_s]
+    bid = blk_off[crow_s] + pos_in_row // b
+    nb = -(-m // b) + rmax
+    ng = -(-nb // group_size)
+    nb = ng * group_size
+    table = jnp.full((nb, b), -1, jnp.int32).at[bid, pos_in_row % b].set(corder)
+    brow = jnp.full((nb,), -10, jnp.int32).at[bid].set(crow_s)
+    valid_c = table >= 0
+    cx = centres[jnp.maximum(table, 0), 0]
+    margin = r * 1e-5 + 1e-6
+    bx_lo = jnp.min(jnp.where(valid_c, cx, jnp.inf), axis=1) - r - margin
+    bx_hi = jnp.max(jnp.where(valid_c, cx, -jnp.inf), axis=1) + r + margin
+    k_lo = jnp.clip(jnp.floor((bx_lo - lo_xyz[0]) / xq) - 2, 0, 2 ** _XBITS).astype(jnp.int32)
+    k_hi = jnp.clip(jnp.floor((bx_hi - lo_xyz[0]) / xq) + 2, 0, 2 ** _XBITS).astype(jnp.int32)
+    los, lens = [], []
+    for d in (-1, 0, 1):
+        rr = brow + d
+        ok = (rr >= 0) & (rr < rmax)
+        base = jnp.clip(rr, 0, rmax - 1) * (2 ** (_XBITS + 1))
+        lo = jnp.searchsorted(pkey_s, base + k_lo, side="left").astype(jnp.int32)
+        hi = jnp.searchsorted(pkey_s, base + k_hi, side="right").astype(jnp.int32)
+        los.append(lo)
+        lens.append(jnp.where(ok, jnp.maximum(hi - lo, 0), 0))
+    total = lens[0] + lens[1] + lens[2]
+    overflow = jnp.any(total > cap)
+    # candidate slots: the three runs one after another, then sorted into index order
+    s = jnp.arange(cap, dtype=jnp.int32)[None, :]
+    l0, l1 = lens[0][:, None], lens[1][:, None]
+    spos = jnp.where(s < l0, los[0][:, None] + s,
+                     jnp.where(s < l0 + l1, los[1][:, None] + s - l0,
+                               los[2][:, None] + s - l0 - l1))
+    cand = jnp.where(s < total[:, None], porder[jnp.clip(spos, 0, n - 1)], n)
+    cand = jnp.sort(cand, axis=1)                              # (nb, cap), index order
+    far = jnp.full((1, 3), 1e18, jnp.float32)
+    pts_pad = jnp.concatenate([points, far])
+    targets = jnp.arange(1, nsample + 1, dtype=jnp.int32)
+
+    def group(args):
+        tab, cnd = args                                        # (G, b), (G, cap)
+        c = centres[jnp.maximum(tab, 0)]                       # (G, b, 3)
+        p = pts_pad[cnd]                                       # (G, cap, 3)
+        d2 = ((c[:, :, None, 0] - p[:, None, :, 0]) ** 2
+              + (c[:, :, None, 1] - p[:, None, :, 1]) ** 2
+              + (c[:, :, None, 2] - p[:, None, :, 2]) ** 2)    # (G, b, cap)
+        csum = jnp.cumsum((d2 <= r2).astype(jnp.int32), axis=-1)
+        slot = jax.vmap(jax.vmap(lambda row: jnp.searchsorted(row, targets, side="left")))(csum)
+        cnt = jnp.minimum(csum[..., -1], nsample)
+        idx = jnp.take_along_axis(cnd[:, None, :], jnp.minimum(slot, cap - 1), axis=-1)
+        j = jnp.arange(nsample, dtype=jnp.int32)
+        idx = jnp.where(j < cnt[..., None], idx, idx[..., :1])
+        idx = jnp.where(cnt[..., None] > 0, idx, -1)
+        return idx.astype(jnp.int32), cnt.astype(jnp.int32)
+
+    idx, cnt = jax.lax.map(group, (table.reshape(ng, group_size, b),
+                                   cand.reshape(ng, group_size, cap)))
+    dest = jnp.where(valid_c, table, m).reshape(-1)
+    out_idx = jnp.full((m, nsample), -1, jnp.int32).at[dest].set(
+        idx.reshape(-1, nsample), mode="drop", unique_indices=True)
+    out_cnt = jnp.zeros((m,), jnp.int32).at[dest].set(cnt.reshape(-1), mode="drop",
+                                                      unique_indices=True)
+    return out_idx, out_cnt, overflow
+
+
+@functools.partial(jax.jit, static_argnames=("nsample", "capacity", "block_size", "max_rows",
+                                             "group_size", "chunk_size"))
+def ball_query_pruned(points, centres, radius, nsample, key=None, *, capacity=1280,
+                      block_size=64, max_rows=32, group_size=16, chunk_size=1024):
+    """:func:`featnet_jax.grouping.ball_query` (same arguments, same result), faster for many
+    centres: each block of centres is compared with the few points near it instead of all N
+    (see :func:`_ball_query_pruned`). Where a block has more than ``capacity`` candidate points
+    (very dense clouds), the dense :func:`~featnet_jax.grouping.ball_query` is used instead, so
+    the result never changes. Under ``vmap`` both paths run (``lax.cond`` becomes a select).
+
+    Args:
+      points: (N, 3) float32, metres; centres: (M, 3); radius: metres; nsample: static.
+      key: optional PRNG key: a uniformly random in-radius subset, as ``ball_query``.
+      capacity, block_size, max_rows, group_size: static tiling (memory ~ group_size *
+        block_size * capacity * 12 bytes); chunk_size: for the dense fallback.
+
+    Returns:
+      indices (M, nsample) int32 (-1 rows for empty balls), counts (M,) int32.
+    """
+    points = jnp.asarray(points, jnp.float32)
+    centres = jnp.asarray(centres, jnp.float32)
+    perm = None
+    if key is not None:
+        perm = jax.random.permutation(key, points.shape[0]).astype(jnp.int32)
+        points = points[perm]
+    idx, cnt, overflow = _ball_query_pruned(points, centres, radius, nsample, capacity,
+                                            block_size, max_rows, group_size)
+    idx, cnt = jax.lax.cond(
+        overflow, lambda: ball_query(points, centres, radius, nsample, chunk_size=chunk_size),
+        lambda: (idx, cnt))
+    if perm is not None:
+        idx = jnp.where(idx >= 0, perm[jnp.maximum(idx, 0)], -1)
+    return idx, cnt
+
+
+# ----------------------------------------------------------------------------------------------
 # Detector on every point (inference mode, BatchNorm folded)
 # ----------------------------------------------------------------------------------------------
 
@@ -221,8 +365,8 @@ def _detect_and_describe(variables, points, key, config: FeatNetConfig) -> Featu
     points = points.astype(jnp.float32)
     # centre the cloud: (p - c) / r is unchanged, the first layer's A(p) - A(c) loses less
     pc = points - jnp.mean(points, axis=0)
-    idx, _ = ball_query(pc, pc, config.radius, config.nsample, key=key,
-                        chunk_size=config.chunk_size)
+    idx, _ = ball_query_pruned(pc, pc, config.radius, config.nsample, key,
+                               chunk_size=config.chunk_size)
     attention, orientation = _detect_all(variables, pc, idx, config)
     keep = nms(pc, attention, config.nms_radius, config.nms_neighbors)
     kp, scores, mask = _select(attention, keep, config.beta, config.max_keypoints)
@@ -307,6 +451,6 @@ def detect(variables, points, key=None, config: FeatNetConfig = FeatNetConfig())
 @functools.partial(jax.jit, static_argnames=("config",))
 def _detect_jit(variables, points, key, config: FeatNetConfig):
     pc = points.astype(jnp.float32) - jnp.mean(points.astype(jnp.float32), axis=0)
-    idx, _ = ball_query(pc, pc, config.radius, config.nsample, key=key,
-                        chunk_size=config.chunk_size)
+    idx, _ = ball_query_pruned(pc, pc, config.radius, config.nsample, key,
+                               chunk_size=config.chunk_size)
     return _detect_all(variables, pc, idx, config)

@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.errors import PointCloudError
 from featnet_jax.grouping import ball_query, group_points
-from featnet_jax.inference import detect, detect_and_describe, nms
+from featnet_jax.inference import ball_query_pruned, detect, detect_and_describe, nms
 from featnet_jax.model import FeatNet
 
 CFG = FeatNetConfig(nsample=32, max_keypoints=96, chunk_size=512)
@@ -70,11 +70,16 @@ def test_nms_simple_cases():
 @pytest.fixture(scope="module")
 def variables():
     net = FeatNet(CFG)
-    x = jnp.asarray(_cloud(99, 31 * 64).reshape(31, 64, 3)) / 5.0
-    v = net.init(jax.random.PRNGKey(1), x[:, :CFG.nsample], False)
-    # non-trivial running statistics, so that folding BatchNorm into Dense is really tested
-    _, upd = net.apply(v, x[:, :CFG.nsample], True, mutable=["batch_stats"])
-    return {"params": v["params"], "batch_stats": upd["batch_stats"]}
+    x = jnp.asarray(_cloud(99, 31 * CFG.nsample).reshape(31, CFG.nsample, 3)) / 5.0
+
+    @jax.jit
+    def init(key, x):
+        v = net.init(key, x, False)
+        # non-trivial running statistics, so that folding BatchNorm into Dense is really tested
+        _, upd = net.apply(v, x, True, mutable=["batch_stats"])
+        return {"params": v["params"], "batch_stats": upd["batch_stats"]}
+
+    return init(jax.random.PRNGKey(1), x)
 
 
 @pytest.fixture(scope="module")
@@ -83,8 +88,8 @@ def cloud_and_features(variables):
     return p, detect_and_describe(variables, p, config=CFG)
 
 
-def test_detector_matches_model(variables):
-    p = _cloud(1, 700)
+def test_detector_matches_model(variables, cloud_and_features):
+    p, _ = cloud_and_features
     att, ori = detect(variables, p, config=CFG)
     idx, _ = ball_query(p, p, CFG.radius, CFG.nsample)
     ref_att, ref_ori = FeatNet(CFG).apply(variables, group_points(p, p, idx, CFG.radius), False,
@@ -135,13 +140,14 @@ def test_matches_numpy_pipeline(variables, cloud_and_features):
     np.testing.assert_allclose(np.asarray(f.descriptors)[:nv], desc, atol=2e-5)
 
 
-def test_vmap_and_jit_equal_single_calls(variables):
-    clouds = np.stack([_cloud(2, 800), _cloud(3, 800)])
-    batched = jax.vmap(lambda q: detect_and_describe(variables, q, config=CFG))(clouds)
-    jitted = jax.jit(lambda v, q: detect_and_describe(v, q, config=CFG))
+def test_vmap_and_jit_equal_single_calls(variables, cloud_and_features):
+    clouds = np.stack([cloud_and_features[0], _cloud(2)])
+    # callable from other JAX code: under jit and vmap
+    batched = jax.jit(jax.vmap(lambda v, q: detect_and_describe(v, q, config=CFG),
+                               in_axes=(None, 0)))(variables, clouds)
     assert batched.descriptors.shape == (2, CFG.max_keypoints, CFG.descriptor_dim)
     for i in range(2):
-        single = jitted(variables, clouds[i])
+        single = detect_and_describe(variables, clouds[i], config=CFG)
         np.testing.assert_array_equal(batched.num_valid[i], single.num_valid)
         np.testing.assert_array_equal(batched.keypoints[i], single.keypoints)
         np.testing.assert_allclose(batched.scores[i], single.scores, rtol=1e-5)
@@ -161,16 +167,16 @@ def test_key_deterministic_and_changes_subsets(variables):
 
 
 def test_fewer_keypoints_than_m(variables):
-    cfg = CFG.replace(max_keypoints=128)
-    p = _cloud(5, 100, extent=1.0)             # 100 points, NMS leaves only a few
-    f = detect_and_describe(variables, p, config=cfg)
+    p = _cloud(5, 80, extent=1.0)              # 80 points (< M), NMS leaves only a few
+    f = detect_and_describe(variables, p, config=CFG)
+    m = CFG.max_keypoints
     nv = int(f.num_valid)
-    assert 0 < nv < 100
-    np.testing.assert_array_equal(f.mask, np.arange(128) < nv)
+    assert 0 < nv < 80 and f.keypoints.shape == (m, 3)
+    np.testing.assert_array_equal(f.mask, np.arange(m) < nv)
     assert (np.asarray(f.keypoints)[nv:] == 0).all()
     assert (np.asarray(f.descriptors)[nv:] == 0).all()
     # beta = 1 keeps only the global maximum
-    f1 = detect_and_describe(variables, p, config=cfg.replace(beta=1.0))
+    f1 = detect_and_describe(variables, p, config=CFG.replace(beta=1.0))
     assert int(f1.num_valid) == 1
 
 
@@ -183,3 +189,19 @@ def test_bad_input_errors(variables):
     bad[[3, 9]] = np.nan
     with pytest.raises(PointCloudError, match="2 of 200 points are NaN or Inf"):
         detect_and_describe(variables, bad, config=CFG)
+
+
+@pytest.mark.parametrize("n_centres, nsample, key, capacity", [
+    (None, 32, None, 1280),
+    (None, 32, 3, 1280),
+    (300, 16, None, 1280),
+    (None, 32, None, 64),          # blocks overflow the capacity: dense fallback
+])
+def test_ball_query_pruned_equals_ball_query(n_centres, nsample, key, capacity):
+    p = _cloud(8)
+    c = p if n_centres is None else p[:n_centres] + 0.3
+    k = None if key is None else jax.random.PRNGKey(key)
+    ref = ball_query(p, c, CFG.radius, nsample, key=k)
+    got = ball_query_pruned(p, c, CFG.radius, nsample, k, capacity=capacity)
+    np.testing.assert_array_equal(got[0], ref[0])
+    np.testing.assert_array_equal(got[1], ref[1])

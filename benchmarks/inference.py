@@ -1,0 +1,144 @@
+"""Speed of ``detect_and_describe`` on the 16,384-point Oxford example cloud, beside Open3D.
+
+    python benchmarks/inference.py [--runs 7] [--no-open3d]
+
+Reports the compile time (first call) apart from the median of ``--runs`` calls after it, the
+achieved GFLOP/s of the matrix products beside this machine's float32 matmul peak measured in the
+same run, Open3D's time for normals + ISS keypoints + FPFH (r = 2 m) on the same cloud and the
+ratio, and the load average (other processes distort timings). The last line is one JSON object.
+Weights: the packaged default weights when present, else random ones (timing does not depend on
+the values).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, _ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+import _common  # noqa: E402
+from featnet_jax.config import FeatNetConfig  # noqa: E402
+from featnet_jax.inference import detect_and_describe  # noqa: E402
+from featnet_jax.model import FeatNet  # noqa: E402
+
+CLOUD = os.path.join(_ROOT, "..", "shared", "data", "3dfeatnet_example", "oxford_270.bin")
+
+
+def load_cloud(path: str = CLOUD) -> np.ndarray:
+    if not os.path.exists(path):
+        sys.exit(f"benchmarks/inference.py: example cloud not found: {os.path.normpath(path)} "
+                 f"(expected ../shared/data/3dfeatnet_example/ beside the repository)")
+    return np.fromfile(path, np.float32).reshape(-1, 6)[:, :3].copy()
+
+
+def get_variables(config: FeatNetConfig, points: np.ndarray):
+    """(variables, config, source): the packaged default weights if available (with their
+    config), else random weights with BN statistics of real clusters."""
+    try:
+        from featnet_jax.pretrained import load_default
+        variables, cfg = load_default()
+        return variables, cfg.replace(chunk_size=config.chunk_size), "default weights"
+    except Exception:  # noqa: BLE001 - fall back to random weights
+        pass
+    net = FeatNet(config)
+    x = jnp.asarray(points[: 64 * config.nsample].reshape(64, config.nsample, 3))
+    x = (x - x[:, :1]) / config.radius
+
+    @jax.jit
+    def init(key, x):
+        v = net.init(key, x, False)
+        _, upd = net.apply(v, x, True, mutable=["batch_stats"])
+        return {"params": v["params"], "batch_stats": upd["batch_stats"]}
+
+    return init(jax.random.PRNGKey(0), x), config, "random weights"
+
+
+def matmul_flops(n: int, config: FeatNetConfig) -> float:
+    """FLOPs of the matrix products: detector on n clusters, descriptor on M clusters."""
+    ns = config.nsample
+    widths = (3,) + tuple(config.detector_mlp)
+    det = sum(a * b for a, b in zip(widths[:-1], widths[1:])) * ns
+    head = (config.detector_mlp[-1],) + tuple(config.detector_head)
+    det += sum(a * b for a, b in zip(head[:-1], head[1:])) + config.detector_head[-1] * 3
+    dw = (3,) + tuple(config.descriptor_mlp)
+    mid = config.descriptor_mid if config.descriptor_dim <= 64 else max(config.descriptor_mid, 256)
+    desc = (sum(a * b for a, b in zip(dw[:-1], dw[1:])) + dw[-1] * mid) * ns
+    desc += dw[-1] * mid + mid * config.descriptor_dim
+    return 2.0 * (n * det + config.max_keypoints * desc)
+
+
+def time_open3d(points: np.ndarray, runs: int) -> float:
+    from featnet_jax.evaluation.baselines import (estimate_normals, fpfh_descriptors,
+                                                  iss_keypoints)
+
+    def run():
+        normals = estimate_normals(points)
+        idx = iss_keypoints(points, np.random.default_rng(0), max_keypoints=1024)
+        return fpfh_descriptors(points, idx, normals)
+
+    run()
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=7)
+    ap.add_argument("--no-open3d", action="store_true", help="skip the Open3D baseline")
+    ap.add_argument("--chunk-size", type=int, default=FeatNetConfig().chunk_size)
+    args = ap.parse_args(argv)
+
+    points = load_cloud()
+    variables, config, wsrc = get_variables(FeatNetConfig(chunk_size=args.chunk_size), points)
+    pts = jnp.asarray(points)
+    load_before = _common.machine_load()["load1"]
+    peak = _common.matmul_peak_gflops()
+    t = _common.time_fn(lambda: detect_and_describe(variables, pts, config=config),
+                        runs=args.runs)
+    feats = detect_and_describe(variables, pts, config=config)
+    compile_s = t["first_s"] - t["median_s"]
+    flops = matmul_flops(len(points), config)
+    gflops = flops / t["median_s"] / 1e9
+    o3d_s = None if args.no_open3d else time_open3d(points, max(3, args.runs // 2))
+    load_after = _common.machine_load()["load1"]
+
+    print(f"detect_and_describe on {os.path.basename(CLOUD)}: {len(points)} points, {wsrc}, "
+          f"M = {config.max_keypoints}, chunk_size = {config.chunk_size}")
+    print(f"  valid keypoints          {int(feats.num_valid)}")
+    print(f"  compile (first call - median)  {compile_s:8.3f} s")
+    print(f"  median of {args.runs} runs       {t['median_s']:8.3f} s "
+          f"(min {t['min_s']:.3f}, max {t['max_s']:.3f})")
+    print(f"  matrix products          {flops / 1e9:8.1f} GFLOP -> {gflops:.1f} GFLOP/s "
+          f"(float32 matmul peak measured now: {peak:.1f} GFLOP/s, "
+          f"floor {flops / 1e9 / peak:.3f} s)")
+    if o3d_s is not None:
+        print(f"  Open3D normals + ISS + FPFH (r = 2 m)  {o3d_s:8.3f} s   "
+              f"ratio ours / Open3D = {t['median_s'] / o3d_s:.2f}")
+    print(f"  load average (1 min) before {load_before:.2f}, after {load_after:.2f} "
+          f"on {os.cpu_count()} CPUs; jax {jax.__version__} on {jax.devices()[0].platform}")
+    _common.print_json({
+        "median_s": round(t["median_s"], 4), "min_s": round(t["min_s"], 4),
+        "compile_s": round(compile_s, 3),
+        "open3d_s": None if o3d_s is None else round(o3d_s, 4),
+        "ratio": None if o3d_s is None else round(t["median_s"] / o3d_s, 3),
+        "gflops": round(gflops, 1), "matmul_peak_gflops": round(peak, 1),
+        "gflop": round(flops / 1e9, 2), "num_points": len(points),
+        "num_valid": int(feats.num_valid), "load1_before": load_before,
+        "load1_after": load_after, "weights": wsrc})
+
+
+if __name__ == "__main__":
+    main()
