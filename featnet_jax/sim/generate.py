@@ -20,6 +20,7 @@ import os
 import time
 
 import numpy as np
+from scipy.signal import lfilter
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
@@ -31,7 +32,7 @@ from featnet_jax.sim.sensors import PushBroom, Scene, Spinning
 from featnet_jax.sim.trajectory import make_drive
 from featnet_jax.sim.world import World, build_world
 
-VERSION = 1
+VERSION = 2
 MARGIN = 60.0           # road before/after the drivable route, m
 WORLD_OFFSET = 10000.0  # worlds are placed 10 km apart in the (GPS) coordinates of the index files
 TEST_POINTS = 16384     # test clouds are downsampled to this many points (paper protocol)
@@ -66,7 +67,17 @@ def _scan_stream(world: World, rng: np.random.Generator, s0: float, s1: float):
     scene = Scene({**world.static, **world.traversal_meshes(rng)})
     drive = make_drive(world, rng, s0, s1, PushBroom.rate_hz)
     pts, org, line = PushBroom().scan(scene, drive.poses, drive.speed, rng)
-    return pts, org, drive.s[line]
+    # INS error: the line scans are placed with slightly wrong (mean-reverting AR(1)) poses
+    err = lfilter([1.0], [1.0, -0.99], rng.normal(0, [0.004, 0.004, 0.002, 4e-5], size=(len(drive.s), 4)), axis=0)
+    e = err[line]
+    c = drive.poses[line, :3, 3]
+    cy, sy = np.cos(e[:, 3]), np.sin(e[:, 3])
+
+    def move(x):
+        d = x - c
+        return np.c_[cy * d[:, 0] - sy * d[:, 1], sy * d[:, 0] + cy * d[:, 1], d[:, 2]] + c + e[:, :3]
+
+    return move(pts), move(org), drive.s[line]
 
 
 def _windows(stream, starts, window):
@@ -92,7 +103,7 @@ def n_train_clouds(p: Preset) -> int:
 
 
 def n_test_clouds(p: Preset) -> int:
-    return int((p.route_length - p.window - p.cloud_spacing / 2) // p.test_spacing) + 1
+    return min(p.test_clouds, int((p.route_length - p.window - 5.0) // p.test_spacing) + 1)
 
 
 def _record(job: Job, name: str) -> str:
@@ -127,8 +138,10 @@ def unit_test(job: Job, w: int, jt: int) -> None:
     j = p.train_traversals + jt
     rng = np.random.default_rng([job.seed, w, j, 1])
     K = n_test_clouds(p)
-    starts = MARGIN + rng.uniform(0, p.cloud_spacing / 2) + p.test_spacing * np.arange(K)
-    stream = _scan_stream(world, rng, MARGIN - 1.0, MARGIN + p.route_length + 1.0)
+    span = (K - 1) * p.test_spacing + p.window + 5.0
+    start = MARGIN + np.random.default_rng([job.seed, w, 9]).uniform(0, max(0.0, p.route_length - span))
+    starts = start + rng.uniform(0, 5.0) + p.test_spacing * np.arange(K)
+    stream = _scan_stream(world, rng, start - 1.0, start + span + 1.0)
     idxs, centres, rots = [], [], []
     for k, (cloud, c) in enumerate(_windows(stream, starts, p.window)):
         idx = (w * p.test_traversals + jt) * K + k

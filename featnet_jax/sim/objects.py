@@ -52,6 +52,13 @@ def prism(mb: MeshBuilder, quad_xy: np.ndarray, zbot, ztop) -> None:
     mb.add(v, _BOX_TRIS)
 
 
+def frustum(mb: MeshBuilder, quad_bot: np.ndarray, quad_top: np.ndarray, zbot: float, ztop: float) -> None:
+    """Solid between a bottom quadrilateral at ``zbot`` and a top one at ``ztop`` (slanted sides)."""
+    v = np.concatenate([np.c_[np.asarray(quad_bot, float), np.full(4, zbot)],
+                        np.c_[np.asarray(quad_top, float), np.full(4, ztop)]])
+    mb.add(v, _BOX_TRIS)
+
+
 def frame_box(mb: MeshBuilder, origin, tangent, normal, u0, u1, v0, v1, z0, z1) -> None:
     """Box ``[u0,u1] x [v0,v1] x [z0,z1]`` in a local frame ``p = origin + u*tangent + v*normal``."""
     o = np.asarray(origin, dtype=np.float64)[:2]
@@ -137,8 +144,8 @@ def building(mb: MeshBuilder, rng: np.random.Generator, origin, tangent, normal,
     ``z_base``: bottom (below the lowest ground under the footprint); ``z_ground``: street level.
     """
     urban = style == "urban"
-    floor_h = rng.uniform(2.9, 3.6)
-    floors = int(rng.integers(2, 7) if urban else rng.integers(1, 3))
+    floor_h = rng.uniform(3.0, 4.0)
+    floors = int(rng.integers(2, 6) if urban else rng.integers(1, 4))
     height = floors * floor_h + (rng.uniform(0.3, 1.2) if urban else 0.3)
     fb = lambda *a: frame_box(mb, origin, tangent, normal, *a)  # noqa: E731
     rec = rng.uniform(0.15, 0.4)  # window recess depth
@@ -345,7 +352,10 @@ def car(mb, rng, center_xy, z_ground, yaw, van: bool = False) -> None:
         fb(0.05, 0.9, 0.1, W - 0.1, z + 0.9, z + H - 0.5)
     else:
         fb(0, L, 0, W, z + 0.3, z + 0.95)
-        fb(L * 0.25, L * 0.75, 0.12, W - 0.12, z + 0.95, z + H)
+        loc = lambda u, v: o + u * t + v * n  # noqa: E731
+        bot = np.array([loc(L * 0.22, 0.1), loc(L * 0.8, 0.1), loc(L * 0.8, W - 0.1), loc(L * 0.22, W - 0.1)])
+        top = np.array([loc(L * 0.33, 0.25), loc(L * 0.62, 0.25), loc(L * 0.62, W - 0.25), loc(L * 0.33, W - 0.25)])
+        frustum(mb, bot, top, z + 0.95, z + H)
 
 
 def pedestrian(mb, rng, base) -> None:

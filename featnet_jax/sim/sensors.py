@@ -18,7 +18,7 @@ import numpy as np
 import open3d as o3d
 
 MATERIALS = {"ground": 0, "structure": 1, "trunks": 2, "vegetation": 3, "transient": 4}
-_ALBEDO = np.array([0.25, 0.45, 0.35, 0.3, 0.6])  # nominal reflectance per material
+_ALBEDO = np.array([0.22, 0.5, 0.35, 0.4, 0.5])  # nominal reflectance per material
 
 
 class Scene:
@@ -50,13 +50,20 @@ class Scene:
         return t, cos, mat
 
 
-def _returns(rng, t, cos, mat, max_range, noise_std):
-    """Keep mask and noisy ranges: max range, grazing-angle and long-range dropouts, noise."""
+def _returns(rng, t, cos, mat, max_range, noise_std, remission_range=18.0):
+    """Keep mask and noisy ranges.
+
+    Detection follows the returned power ``albedo * cos(incidence)^0.5 / r^2`` against the level of
+    a 10 % target at ``remission_range`` (SICK LMS-151: 18 m at 10 % remission, 50 m max), with
+    a soft threshold, so dark ground at grazing incidence and long range is often missed; plus
+    ``max_range``, a 1 % random loss and Gaussian range noise (twice as large on foliage).
+    """
     hit = np.isfinite(t) & (t < max_range) & (t > 0.3)
-    p_graze = np.clip((0.2 - cos) / 0.2, 0, 1) ** 2 * 0.9
-    p_far = np.clip((t - 0.6 * max_range) / (0.4 * max_range), 0, 1) * 0.7
-    p_drop = 1 - (1 - p_graze) * (1 - np.nan_to_num(p_far)) * 0.99
-    keep = hit & (rng.random(len(t)) >= p_drop)
+    tt = np.where(hit, t, 1.0)
+    albedo = _ALBEDO[np.clip(mat, 0, None)]
+    snr = albedo * np.sqrt(np.clip(cos, 1e-3, 1.0)) / tt ** 2 / (0.1 / remission_range ** 2)
+    p_det = np.clip(np.log(snr) / 1.5 + 0.5, 0.0, 1.0) * 0.99
+    keep = hit & (rng.random(len(t)) < p_det)
     std = np.where(mat == MATERIALS["vegetation"], 2.0 * noise_std, noise_std)
     r = t + rng.normal(0, 1, size=len(t)) * std
     return keep, r
@@ -129,7 +136,7 @@ class Spinning:
         org = pose[:3, 3] + R @ np.array([0.0, 0.0, self.mount_z])
         dirs = d @ R.T
         t, cos, mat = scene.cast(np.broadcast_to(org, dirs.shape), dirs)
-        keep, r = _returns(rng, t, cos, mat, self.max_range, self.noise_std)
+        keep, r = _returns(rng, t, cos, mat, self.max_range, self.noise_std, remission_range=50.0)
         pts = d[keep] * r[keep, None]
         refl = np.clip(_ALBEDO[np.clip(mat[keep], 0, None)] * (0.4 + 0.6 * cos[keep])
                        + rng.normal(0, 0.05, size=int(keep.sum())), 0, 1)

@@ -89,7 +89,7 @@ class World:
                 p0, p1, z0, h = args
                 ob.hedge(veg, lrng, p0, p1, z0, h * jitter ** 0.2)
         cars = ob.MeshBuilder()
-        occ = rng.uniform(0.3, 0.85) if occupancy is None else occupancy
+        occ = rng.uniform(0.45, 0.95) if occupancy is None else occupancy
         for x, y, yaw, z in self.parking:
             if rng.random() < occ:
                 dy = rng.uniform(-0.6, 0.6)
@@ -121,7 +121,7 @@ def make_route(rng: np.random.Generator, length: float):
     zones = [0]
     junctions = []
     total = 0.0
-    zone = int(rng.choice(3, p=[0.5, 0.3, 0.2]))
+    zone = int(rng.choice(3, p=[0.65, 0.25, 0.1]))
     while total < length:
         seg = rng.uniform(50, 150)
         turn = rng.uniform(-0.7, 0.7) if rng.random() < 0.35 else rng.normal(0, 0.03)
@@ -147,7 +147,7 @@ def make_route(rng: np.random.Generator, length: float):
         total += R * abs(delta)
         junctions.append((apex, h_in, h))
         if rng.random() < 0.6:
-            zone = int(rng.choice(3, p=[0.5, 0.3, 0.2]))
+            zone = int(rng.choice(3, p=[0.65, 0.25, 0.1]))
     xy = np.concatenate(pts)
     # resample to 1 m
     s = np.r_[0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
@@ -323,7 +323,7 @@ def _populate_side(rng, r, ri, side, nrm, t, terrain, occ, structure, trunks, fo
         walkway.append(np.r_[r.xy[k] + nrm[k] * (kerb + 0.5 * r.sidewalk), hz(r.xy[k]) + CURB])
         k += int(max(4, rng.normal(lamp_every / 2, 4)))
     # street trees
-    if rng.random() < 0.45 and r.sidewalk > 2.2:
+    if rng.random() < 0.55 and r.sidewalk > 2.2:
         for k in range(int(rng.integers(2, 10)), n - 2, int(rng.uniform(8, 16))):
             p = r.xy[k] + nrm[k] * (kerb + 1.0)
             if on_other_road(p, ri, 1.5):
@@ -338,11 +338,11 @@ def _populate_side(rng, r, ri, side, nrm, t, terrain, occ, structure, trunks, fo
         k = int(u)
         z = zone_name(r.zone[k])
         if z == "urban":
-            gap = 0.0 if rng.random() < 0.6 else rng.uniform(1.0, 7.0)
-            width, depth, setb = rng.uniform(7, 28), rng.uniform(9, 20), rng.uniform(0.0, 1.0)
+            gap = 0.0 if rng.random() < 0.75 else rng.uniform(1.0, 6.0)
+            width, depth, setb = rng.uniform(7, 28), rng.uniform(9, 20), rng.uniform(0.0, 0.6)
         elif z == "suburban":
-            gap = rng.uniform(2.0, 9.0)
-            width, depth, setb = rng.uniform(7, 14), rng.uniform(7, 12), rng.uniform(3.0, 9.0)
+            gap = rng.uniform(2.0, 7.0)
+            width, depth, setb = rng.uniform(7, 14), rng.uniform(7, 12), rng.uniform(2.0, 6.0)
         else:
             gap = rng.uniform(5.0, 20.0)
             width = rng.uniform(10, 25)
@@ -388,13 +388,13 @@ def _populate_side(rng, r, ri, side, nrm, t, terrain, occ, structure, trunks, fo
                 ob.fence(structure, pa, pb, zf, rng.uniform(0.8, 1.5))
             elif kind < 0.8:
                 ob.wall(structure, pa, pb, zf, rng.uniform(0.5, 1.8))
-            if rng.random() < 0.5:
+            if rng.random() < 0.6:
                 p = front + tt * rng.uniform(1, w - 1) + nn * rng.uniform(1.5, max(1.6, setb - 1))
                 s = int(rng.integers(1 << 30))
                 base = np.r_[p, hz(p)]
                 ob.tree(trunks, ob.MeshBuilder(), np.random.default_rng(s), base, rng.uniform(0.7, 1.1))
                 foliage.append(("tree", s, (base, 1.0)))
-            if rng.random() < 0.4:
+            for _ in range(int(rng.integers(0, 3))):
                 p = front + tt * rng.uniform(1, w - 1) + nn * rng.uniform(1.0, max(1.1, setb - 0.5))
                 r_ = [rng.uniform(0.4, 1.2)] * 2 + [rng.uniform(0.4, 1.0)]
                 foliage.append(("bush", int(rng.integers(1 << 30)), (np.r_[p, hz(p) + r_[2] * 0.8], r_, 20.0)))

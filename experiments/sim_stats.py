@@ -1,0 +1,184 @@
+"""Realism of the simulator: synthetic test clouds beside the real Oxford example clouds.
+
+    python -m experiments.sim_stats --data=/work/data/synth_default
+
+Prints a markdown table: points per cloud, share of ground points, heights above the ground,
+|n_z| distribution, nearest-neighbour spacing, and the success rate of Open3D ISS + FPFH + RANSAC
+under the paper protocol (RANSAC 3-point, 1.0 m inlier threshold, <= 10,000 iterations at 99 %
+confidence; success when RTE < 2 m and RRE < 5 deg) on synthetic test pairs and on random-yaw
+trials of the real example pair (ground truth from REFERENCE.md, test case 26).
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import open3d as o3d
+from absl import flags
+from scipy.spatial import cKDTree
+
+from experiments._cli import run_main
+from featnet_jax.errors import DatasetError
+from featnet_jax.geometry import make_transform, quat_to_matrix, random_yaw_transform, rre_deg, rte
+
+FLAGS = flags.FLAGS
+flags.DEFINE_string("data", None, "synthetic dataset root (with test_models/)")
+flags.DEFINE_string("real_dir", os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data",
+                                             "3dfeatnet_example"), "folder of oxford_270.bin / oxford_456.bin")
+flags.DEFINE_integer("trials", 30, "random-yaw trials of the real pair")
+flags.DEFINE_integer("max_pairs", 60, "synthetic test pairs to register (random subset)")
+flags.DEFINE_integer("max_clouds", 40, "synthetic clouds for the statistics")
+flags.DEFINE_integer("seed", 0, "random seed")
+
+# ground truth of the example pair: maps oxford_456 into oxford_270's frame (REFERENCE.md)
+REAL_T = make_transform(
+    quat_to_matrix([0.949471387446567, -0.00459102089212152, -0.000201595593149864, -0.313819958426285]),
+    [11.2205663032545, 4.91111082490333, 0.113109519604])
+
+
+def read_cloud(path: str) -> np.ndarray:
+    a = np.fromfile(path, dtype=np.float32)
+    if a.size == 0 or a.size % 6:
+        raise DatasetError(f"{path}: not a float32 x y z nx ny nz cloud ({a.size} floats)")
+    return a.reshape(-1, 6)
+
+
+def ground_mask(cloud: np.ndarray, cell: float = 2.0) -> np.ndarray:
+    """Ground points: |n_z| > 0.9 and within 0.3 m of the lowest point of their 2 m cell."""
+    ij = np.floor(cloud[:, :2] / cell).astype(np.int64)
+    _, inv = np.unique(ij, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    zmin = np.full(inv.max() + 1, np.inf)
+    np.minimum.at(zmin, inv, cloud[:, 2])
+    return (np.abs(cloud[:, 5]) > 0.9) & (cloud[:, 2] - zmin[inv] < 0.3)
+
+
+def cloud_stats(cloud: np.ndarray) -> dict:
+    g = ground_mask(cloud)
+    zg = np.median(cloud[g, 2]) if g.any() else np.percentile(cloud[:, 2], 5)
+    h = cloud[:, 2] - zg
+    nz = np.abs(cloud[:, 5])
+    d, _ = cKDTree(cloud[:, :3]).query(cloud[:, :3], k=2)
+    r = np.linalg.norm(cloud[:, :2] - cloud[:, :2].mean(0), axis=1)
+    return {"points": len(cloud), "ground": g.mean(), "h50": np.percentile(h, 50), "h75": np.percentile(h, 75),
+            "h95": np.percentile(h, 95), "h99": np.percentile(h, 99),
+            "nz<0.2": (nz < 0.2).mean(), "0.2-0.8": ((nz >= 0.2) & (nz < 0.8)).mean(), "nz>0.8": (nz >= 0.8).mean(),
+            "nn50": np.percentile(d[:, 1], 50), "nn90": np.percentile(d[:, 1], 90), "r_xy50": np.median(r)}
+
+
+def _pcd(points):
+    p = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    return p
+
+
+def iss_fpfh(cloud: np.ndarray):
+    """ISS keypoints (salient 0.8 m, NMS 0.5 m) and FPFH descriptors (normals 1 m, FPFH 2 m)."""
+    pcd = _pcd(cloud[:, :3])
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamRadius(1.0))
+    kp = o3d.geometry.keypoint.compute_iss_keypoints(pcd, salient_radius=0.8, non_max_radius=0.5,
+                                                     gamma_21=0.975, gamma_32=0.975, min_neighbors=5)
+    fpfh = o3d.pipelines.registration.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamRadius(2.0))
+    idx = cKDTree(cloud[:, :3]).query(np.asarray(kp.points))[1]
+    kp_pcd = _pcd(cloud[idx, :3])
+    feat = o3d.pipelines.registration.Feature()
+    feat.data = np.asarray(fpfh.data)[:, idx]
+    return kp_pcd, feat
+
+
+def register(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Estimate the transform mapping ``src`` into ``dst`` (ISS + FPFH + RANSAC)."""
+    ks, fs = iss_fpfh(src)
+    kd, fd = iss_fpfh(dst)
+    reg = o3d.pipelines.registration
+    res = reg.registration_ransac_based_on_feature_matching(
+        ks, kd, fs, fd, False, 1.0, reg.TransformationEstimationPointToPoint(False), 3, [],
+        reg.RANSACConvergenceCriteria(10000, 0.99))
+    return np.asarray(res.transformation)
+
+
+def success(T_est, T_gt) -> bool:
+    return rte(T_est, T_gt) < 2.0 and rre_deg(T_est, T_gt) < 5.0
+
+
+def transform_cloud(T, c):
+    return np.c_[c[:, :3] @ T[:3, :3].T + T[:3, 3], c[:, 3:] @ T[:3, :3].T].astype(np.float32)
+
+
+def synthetic_pairs(root: str):
+    gt = os.path.join(root, "test_models", "groundtruths.txt")
+    if not os.path.exists(gt):
+        raise DatasetError(f"{gt}: missing (run experiments.make_synthetic first)")
+    pairs = []
+    with open(gt) as f:
+        next(f)
+        for line in f:
+            v = line.split("\t")
+            pairs.append((int(v[0]), int(v[1]), make_transform(quat_to_matrix(np.array(v[5:9], float)),
+                                                               np.array(v[2:5], float))))
+    return pairs
+
+
+def overlap(c1, c2, T) -> float:
+    d, _ = cKDTree(c1[:, :3]).query(c2[:, :3] @ T[:3, :3].T + T[:3, 3])
+    return float((d < 0.3).mean())
+
+
+def main(argv):
+    del argv
+    rng = np.random.default_rng(FLAGS.seed)
+    o3d.utility.random.seed(FLAGS.seed)
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    rows = {}
+    real = [read_cloud(os.path.join(FLAGS.real_dir, f"oxford_{n}.bin")) for n in (270, 456)]
+    rows["Oxford (real, 2 clouds)"] = [cloud_stats(c) for c in real]
+    real_ov = overlap(real[0], real[1], REAL_T)
+    ok = 0
+    for _ in range(FLAGS.trials):
+        Y = random_yaw_transform(rng)
+        src = transform_cloud(Y, real[1])
+        ok += success(register(src, real[0]), REAL_T @ np.linalg.inv(Y))
+    real_succ = ok / FLAGS.trials
+    stats_rows, synth_succ, ovs = None, None, []
+    if FLAGS.data:
+        pairs = synthetic_pairs(FLAGS.data)
+        tm = os.path.join(FLAGS.data, "test_models")
+        ids = sorted({int(f[:-4]) for f in os.listdir(tm) if f.endswith(".bin")})
+        pick = rng.choice(ids, size=min(FLAGS.max_clouds, len(ids)), replace=False)
+        stats_rows = [cloud_stats(read_cloud(os.path.join(tm, f"{i}.bin"))) for i in pick]
+        sel = rng.choice(len(pairs), size=min(FLAGS.max_pairs, len(pairs)), replace=False)
+        ok = 0
+        for s in sel:
+            i, j, T = pairs[s]
+            c1, c2 = read_cloud(os.path.join(tm, f"{i}.bin")), read_cloud(os.path.join(tm, f"{j}.bin"))
+            ovs.append(overlap(c1, c2, T))
+            ok += success(register(c2, c1), T)
+        synth_succ = ok / len(sel)
+        rows[f"synthetic ({len(pick)} test clouds)"] = stats_rows
+    keys = list(rows[next(iter(rows))][0])
+    print("| statistic | " + " | ".join(rows) + " |")
+    print("|---|" + "---|" * len(rows))
+    for k in keys:
+        vals = []
+        for v in rows.values():
+            a = np.array([s[k] for s in v], dtype=float)
+            fmt = "{:.0f}" if k == "points" else ("{:.1%}" if k in ("ground", "nz<0.2", "0.2-0.8", "nz>0.8")
+                                                 else "{:.2f}")
+            vals.append(fmt.format(a.mean()) + (f" ± {fmt.format(a.std())}" if len(a) > 2 else ""))
+        label = {"h50": "height above ground, median (m)", "h75": "height above ground, 75 % (m)",
+                 "h95": "height above ground, 95 % (m)", "h99": "height above ground, 99 % (m)",
+                 "nz<0.2": "\\|n_z\\| < 0.2 (walls)", "0.2-0.8": "0.2 <= \\|n_z\\| < 0.8 (clutter)",
+                 "nz>0.8": "\\|n_z\\| >= 0.8 (ground, roofs)", "nn50": "NN spacing, median (m)",
+                 "nn90": "NN spacing, 90 % (m)", "r_xy50": "horizontal radius, median (m)",
+                 "points": "points per cloud", "ground": "ground share"}[k]
+        print(f"| {label} | " + " | ".join(vals) + " |")
+    succ = [f"{real_succ:.0%} ({FLAGS.trials} random-yaw trials)"]
+    ovl = [f"{real_ov:.0%}"]
+    if synth_succ is not None:
+        succ.append(f"{synth_succ:.0%} ({len(ovs)} pairs)")
+        ovl.append(f"{np.mean(ovs):.0%}")
+    print("| pair overlap (points within 0.3 m under ground truth) | " + " | ".join(ovl) + " |")
+    print("| ISS + FPFH + RANSAC success (RTE < 2 m, RRE < 5 deg) | " + " | ".join(succ) + " |")
+
+
+if __name__ == "__main__":
+    run_main(main)
