@@ -152,3 +152,26 @@ def test_plots_write_files(tmp_path):
     for f in out:
         with open(f, "rb") as fh:
             assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_describe_at_equals_detect_and_describe():
+    """Our descriptor at given keypoints (used by rs/rscs/iss + ours) is the descriptor that
+    detect_and_describe computes at its own keypoints, with the same orientation."""
+    import jax
+    import jax.numpy as jnp
+
+    from featnet_jax.config import FeatNetConfig
+    from featnet_jax.inference import detect_and_describe
+    from featnet_jax.model import FeatNet
+
+    cfg = FeatNetConfig(nsample=16, max_keypoints=24, chunk_size=256)
+    v = FeatNet(cfg).init(jax.random.PRNGKey(1), jnp.zeros((1, 4, cfg.nsample, 3)), False)
+    pts = _planes(np.random.default_rng(7), n=200)
+    f = detect_and_describe(v, jnp.asarray(pts), config=cfg)
+    m = np.asarray(f.mask)
+    g = B.describe_at(v, pts, np.asarray(f.keypoints)[m], None, cfg)
+    k = int(m.sum())
+    assert k >= 3 and int(g.num_valid) == k
+    np.testing.assert_allclose(g.descriptors[:k], np.asarray(f.descriptors)[m], atol=2e-3)
+    np.testing.assert_allclose(g.scores[:k], np.asarray(f.scores)[m], rtol=1e-3, atol=1e-5)
+    assert np.all(g.descriptors[k:] == 0) and not g.mask[k:].any()

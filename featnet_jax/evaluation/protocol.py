@@ -20,6 +20,7 @@ import csv
 import dataclasses
 import os
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
@@ -504,7 +505,9 @@ def demo_pair(seed: int = 0, num_points: int = 16384
         try:
             tgt, src, T = _sim_demo_pair(seed)
             what = "simulator, two drives of one world"
-        except (ImportError, AttributeError, TypeError, StopIteration, DatasetError):
+        except Exception as e:  # noqa: BLE001 - the simulator's internals may change
+            warnings.warn(f"simulator demo pair unavailable ({type(e).__name__}: {e}); using "
+                          "the built-in procedural street")
             tgt, src, T = _fallback_demo_pair(seed)
             what = "built-in procedural street"
     rng = np.random.default_rng([seed, 99])
