@@ -167,8 +167,8 @@ def main(argv):
                                       for m, r in results.items()}, out("precision.png"),
                                 title=f"Keypoint match precision ({FLAGS.dataset})")
     print(md)
-    print(f"written: {', '.join(out(f) for f in ('results.json', 'results.md', 'pairs.csv', 'precision.png'))}"
-          f" ({wall:.1f} s)")
+    files = ("results.json", "results.md", "pairs.csv", "precision.png")
+    print(f"written: {', '.join(out(f) for f in files)} ({wall:.1f} s)")
     return 0
 
 

@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from featnet_jax.evaluation.metrics import json_safe
 from featnet_jax.geometry import make_transform, matrix_to_quat, rotation_z
 
 REPO = Path(__file__).resolve().parents[1]
