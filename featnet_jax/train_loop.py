@@ -322,6 +322,22 @@ def _descriptor_from(path: Path, state):
     return state.replace(params=params, batch_stats=stats)
 
 
+_INITIAL_STATES: dict = {}
+
+
+def _initial_state(cfg: FeatNetConfig, key, tx, num_points: int, cache_key: tuple):
+    """``training.create_train_state``, memoised per process (host copy): its initialisation is
+    compiled anew on every call, which dominates short runs and tests that restart in-process."""
+    from featnet_jax.training import create_train_state
+    k = (cfg, tuple(np.asarray(jax.random.key_data(key)).ravel().tolist()), num_points, cache_key)
+    if k not in _INITIAL_STATES:
+        while len(_INITIAL_STATES) >= 4:
+            _INITIAL_STATES.pop(next(iter(_INITIAL_STATES)))
+        _INITIAL_STATES[k] = jax.device_get(create_train_state(key, cfg, tx, num_points))
+    host = _INITIAL_STATES[k]
+    return host.replace(tx=tx)
+
+
 @functools.lru_cache(maxsize=8)
 def _train_step_fn(cfg: FeatNetConfig, mode: str, loss: str):
     """``training.make_train_step``, compiled once per process for each (config, mode, loss)."""
@@ -332,26 +348,31 @@ def _train_step_fn(cfg: FeatNetConfig, mode: str, loss: str):
 def _run_phase(config, workdir: Path, phase: str, num_steps: int, offset: int, dataset,
                mesh, validation, logger_factory, stop_at_step, save_at_stop, progress
                ) -> dict[str, Any]:
-    from featnet_jax.training import create_train_state
-
     cfg = model_config(config)
     loss_name = phase_loss(config, phase)
     is_main = jax.process_index() == 0
     ckpt = PhaseCheckpointer(phase_dir(workdir, phase), keep=int(config.keep_checkpoints))
+    summary = {"phase": phase, "num_steps": num_steps}
+    start = ckpt.latest_step()
+    if start is not None and start >= num_steps:
+        log.info("%s: already complete (%d steps)", phase, num_steps)
+        ckpt.close()
+        summary.update(start_step=int(start), final_step=int(start))
+        return summary
+
     tx, schedule = make_optimizer(config.optimizer, num_steps)
     init_key, base_rng = jax.random.split(
         jax.random.fold_in(jax.random.key(int(config.seed)), PHASES.index(phase)))
-    state = create_train_state(init_key, cfg, tx, int(config.num_points))
+    state = _initial_state(cfg, init_key, tx, int(config.num_points),
+                           (phase, config.optimizer.to_json(), num_steps, int(config.seed)))
     meta = {"phase": phase, "num_steps": int(num_steps),
-            "model_config": json.loads(json.dumps(cfg.to_dict())),
-            "loss": loss_name}
-    summary = {"phase": phase, "num_steps": num_steps}
+            "model_config": json.loads(json.dumps(cfg.to_dict())), "loss": loss_name}
 
-    start = ckpt.latest_step()
     if start is not None:
         state, base_rng, old = ckpt.restore(start, state)
         log.info("%s: resuming from step %d of %d (%s)", phase, start, num_steps, ckpt.directory)
         if old.get("model_config") != meta["model_config"]:
+            ckpt.close()
             raise CheckpointError(f"{ckpt.directory}: checkpoints were written with another model "
                                   f"config; use a fresh --workdir")
     else:
@@ -366,11 +387,6 @@ def _run_phase(config, workdir: Path, phase: str, num_steps: int, offset: int, d
                 log.warning("full: no pretrain checkpoint in %s; the descriptor starts from "
                             "random weights", src)
     summary["start_step"] = int(start)
-    if start >= num_steps:
-        log.info("%s: already complete (%d steps)", phase, num_steps)
-        ckpt.close()
-        summary["final_step"] = int(start)
-        return summary
 
     state = shd.replicate(state, mesh)
     step_fn = _train_step_fn(cfg, phase, loss_name)
