@@ -133,6 +133,9 @@ def main(argv):
         print(f"result written: {FLAGS.output}")
     if not res["success"]:
         raise RegistrationError(res["failure"])
+    if "rte_m" in res and not (res["rte_m"] < 2.0 and res["rre_deg"] < 5.0):
+        raise RegistrationError(f"the demo pair was registered wrongly (RTE {res['rte_m']:.2f} m, "
+                                f"RRE {res['rre_deg']:.2f} deg; weights: {res['weights']})")
     return 0
 
 
