@@ -326,6 +326,9 @@ def _detector_chunk(table, centre_ids, idx, point, head, att, ori):
     return a, jnp.arctan2(v[:, 1], v[:, 0])
 
 
+_DETECTOR_TILE = 128  # centres per detector step (at most config.chunk_size)
+
+
 def _detect_all(variables, pc, idx, config: FeatNetConfig):
     """Attention and orientation with every point of ``pc (N, 3)`` as a centre."""
     n = pc.shape[0]
@@ -333,7 +336,9 @@ def _detect_all(variables, pc, idx, config: FeatNetConfig):
     w0 = point[0][0] * (1.0 / config.radius)                              # (3, c1)
     # first layer, affine in (p - c) / r: A(p) - A(c), with A(p) = p W0 / r (per coordinate)
     table = pc[:, 0:1] * w0[0] + pc[:, 1:2] * w0[1] + pc[:, 2:3] * w0[2]  # (N, c1)
-    c = max(1, min(config.chunk_size, n))
+    # small tiles keep each tile's activations (tile * nsample rows) in cache: on a 2-core
+    # Xeon, 128 centres ran ~2x faster than 2048 (benchmarks/inference.py)
+    c = max(1, min(config.chunk_size, _DETECTOR_TILE, n))
     n_chunks = -(-n // c)
     pad = n_chunks * c - n
     ids = jnp.arange(n + pad, dtype=jnp.int32) % n

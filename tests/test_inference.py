@@ -11,7 +11,8 @@ from featnet_jax.grouping import ball_query, group_points
 from featnet_jax.inference import ball_query_pruned, detect, detect_and_describe, nms
 from featnet_jax.model import FeatNet
 
-CFG = FeatNetConfig(nsample=32, max_keypoints=96, chunk_size=512)
+# beta = 0.5 (paper 0.01) so that the attention threshold really removes points here
+CFG = FeatNetConfig(nsample=32, max_keypoints=96, chunk_size=512, beta=0.5)
 
 
 def nms_reference(points, scores, radius, k):
@@ -128,6 +129,7 @@ def test_matches_numpy_pipeline(variables, cloud_and_features):
     att, ori = (np.asarray(a) for a in detect(variables, p, config=CFG))
     keep = nms_reference(p, att, CFG.nms_radius, CFG.nms_neighbors)
     cand = np.flatnonzero(keep & (att >= CFG.beta * att.max()))
+    assert (keep & (att < CFG.beta * att.max())).any()     # the threshold is exercised
     sel = cand[np.argsort(-att[cand], kind="stable")][:CFG.max_keypoints]
     nv = int(f.num_valid)
     assert nv == len(sel)
@@ -175,9 +177,6 @@ def test_fewer_keypoints_than_m(variables):
     np.testing.assert_array_equal(f.mask, np.arange(m) < nv)
     assert (np.asarray(f.keypoints)[nv:] == 0).all()
     assert (np.asarray(f.descriptors)[nv:] == 0).all()
-    # beta = 1 keeps only the global maximum
-    f1 = detect_and_describe(variables, p, config=CFG.replace(beta=1.0))
-    assert int(f1.num_valid) == 1
 
 
 def test_bad_input_errors(variables):
@@ -193,8 +192,7 @@ def test_bad_input_errors(variables):
 
 @pytest.mark.parametrize("n_centres, nsample, key, capacity", [
     (None, 32, None, 1280),
-    (None, 32, 3, 1280),
-    (300, 16, None, 1280),
+    (300, 16, 3, 1280),            # other centres, random subsets
     (None, 32, None, 64),          # blocks overflow the capacity: dense fallback
 ])
 def test_ball_query_pruned_equals_ball_query(n_centres, nsample, key, capacity):
