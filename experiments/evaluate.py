@@ -39,7 +39,7 @@ import os
 import time
 import warnings
 
-from absl import flags
+from absl import flags, logging
 
 from experiments._cli import run_main
 
@@ -84,6 +84,7 @@ def main(argv):
     if len(argv) > 1:
         raise flags.Error(f"unexpected arguments: {argv[1:]}")
     warnings.filterwarnings("default")
+    logging.set_verbosity(logging.WARNING)   # no INFO lines of JAX backend probing
     from featnet_jax.errors import UserError
     from featnet_jax.evaluation import metrics, plots, protocol
     from featnet_jax.evaluation.baselines import METHOD_NAMES, METHODS, NEEDS_MODEL

@@ -18,7 +18,7 @@ import os
 import sys
 import warnings
 
-from absl import flags
+from absl import flags, logging
 
 from experiments._cli import run_main
 
@@ -93,6 +93,7 @@ def main(argv):
     if len(argv) > 1:
         raise flags.Error(f"unexpected arguments: {argv[1:]}")
     warnings.filterwarnings("default")
+    logging.set_verbosity(logging.WARNING)   # no INFO lines of JAX backend probing
     import jax
 
     from featnet_jax.errors import UserError

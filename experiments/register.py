@@ -31,7 +31,7 @@ import time
 import warnings
 from pathlib import Path
 
-from absl import flags
+from absl import flags, logging
 
 from experiments._cli import run_main
 
@@ -69,6 +69,7 @@ def main(argv):
     if len(argv) > 1:
         raise flags.Error(f"unexpected arguments: {argv[1:]}")
     warnings.filterwarnings("default")
+    logging.set_verbosity(logging.WARNING)   # no INFO lines of JAX backend probing
     import numpy as np
 
     from featnet_jax.errors import RegistrationError, UserError

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import warnings
 
-from absl import flags
+from absl import flags, logging
 
 from experiments._cli import run_main
 
@@ -35,6 +35,7 @@ def main(argv):
     if len(argv) > 1:
         raise flags.Error(f"unexpected arguments: {argv[1:]}")
     warnings.filterwarnings("default")
+    logging.set_verbosity(logging.WARNING)   # no INFO lines of JAX backend probing
     import jax
     import numpy as np
 
