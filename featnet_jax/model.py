@@ -40,7 +40,14 @@ class BatchNorm(nn.Module):
     epsilon: float = 1e-3
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+    def __call__(self, x: jax.Array, train: bool, relu: bool = False,
+                 pool: bool = False) -> jax.Array:
+        """Normalise ``x (..., C)``; optionally ReLU, then max-pool over axis -2.
+
+        With ``pool``, ``max_p act(a * x_p + b) = act(a * max_p x_p + b)`` for a >= 0 (and with
+        the min for a < 0), act being identity or ReLU (both non-decreasing): the result is
+        exact, and the normalised per-point tensor is never formed.
+        """
         c = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
@@ -57,7 +64,21 @@ class BatchNorm(nn.Module):
         else:
             mean, var = ra_mean.value, ra_var.value
         mul = scale * jax.lax.rsqrt(var + self.epsilon)
-        return x * mul + (bias - mean * mul)
+        shift = bias - mean * mul
+        if pool:
+            x = jnp.where(mul >= 0, jnp.max(x, axis=-2), jnp.min(x, axis=-2))
+        y = x * mul + shift
+        return nn.relu(y) if relu else y
+
+
+def _dense2d(layer: nn.Module, x: jax.Array) -> jax.Array:
+    """Apply a Dense layer to the (rows, channels) view of ``x (..., C)``.
+
+    XLA:CPU differentiates a 2-D matmul with two plain GEMMs; on (..., P, C) inputs the weight
+    gradient contracts several axes and was measured 2x slower.
+    """
+    lead = x.shape[:-1]
+    return layer(x.reshape(-1, x.shape[-1])).reshape(lead + (-1,))
 
 
 class SharedMLP(nn.Module):
@@ -73,14 +94,18 @@ class SharedMLP(nn.Module):
     final_relu: bool = True
     bn_decay: float = 0.9
     bn_epsilon: float = 1e-3
+    pool: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+        """x (..., C_in) -> (..., widths[-1]); with ``pool``, the last layer's output is
+        max-pooled over axis -2: (..., P, C_in) -> (..., widths[-1])."""
+        n = len(self.widths)
         for i, w in enumerate(self.widths):
-            x = nn.Dense(w, use_bias=False, kernel_init=_INIT, name=f"dense_{i}")(x)
-            x = BatchNorm(self.bn_decay, self.bn_epsilon, name=f"bn_{i}")(x, train)
-            if self.final_relu or i + 1 < len(self.widths):
-                x = nn.relu(x)
+            x = _dense2d(nn.Dense(w, use_bias=False, kernel_init=_INIT, name=f"dense_{i}"), x)
+            last = i + 1 == n
+            x = BatchNorm(self.bn_decay, self.bn_epsilon, name=f"bn_{i}")(
+                x, train, relu=self.final_relu or not last, pool=self.pool and last)
         return x
 
 
@@ -98,8 +123,7 @@ class Detector(nn.Module):
         """grouped: (..., M, nsample, 3). Returns attention (..., M) >= 0, orientation (..., M)."""
         cfg = self.config
         bn = dict(bn_decay=cfg.bn_decay, bn_epsilon=cfg.bn_epsilon)
-        h = SharedMLP(cfg.detector_mlp, name="point_mlp", **bn)(grouped, train)
-        h = jnp.max(h, axis=-2)
+        h = SharedMLP(cfg.detector_mlp, pool=True, name="point_mlp", **bn)(grouped, train)
         h = SharedMLP(cfg.detector_head, name="head_mlp", **bn)(h, train)
         att = nn.softplus(nn.Dense(1, kernel_init=_INIT, name="attention")(h))[..., 0]
         v = nn.Dense(2, kernel_init=_INIT, name="orientation")(h)
@@ -127,9 +151,10 @@ class Descriptor(nn.Module):
         c = h.shape[-1]
         mid = cfg.descriptor_mid if cfg.descriptor_dim <= 64 else max(cfg.descriptor_mid, 256)
         kernel = self.param("mid_kernel", _INIT, (2 * c, mid), jnp.float32)
-        h = h @ kernel[:c] + pooled @ kernel[c:]   # == concat([h, pooled]) @ kernel
-        h = BatchNorm(cfg.bn_decay, cfg.bn_epsilon, name="mid_bn")(h, train)
-        h = jnp.max(h, axis=-2)
+        lead = h.shape[:-1]
+        h = (h.reshape(-1, c) @ kernel[:c]).reshape(lead + (mid,)) + pooled @ kernel[c:]
+        # == concat([h, broadcast(pooled)]) @ kernel
+        h = BatchNorm(cfg.bn_decay, cfg.bn_epsilon, name="mid_bn")(h, train, pool=True)
         f = SharedMLP((cfg.descriptor_dim,), final_relu=False, name="out_mlp", **bn)(h, train)
         return f * jax.lax.rsqrt(jnp.maximum(jnp.sum(f * f, axis=-1, keepdims=True), 1e-12))
 

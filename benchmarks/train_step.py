@@ -1,0 +1,128 @@
+"""Benchmark: the paper-configuration train step (B = 6 triplets, 4,096 points, K = 512, ns 64).
+
+    python benchmarks/train_step.py [--mode full|pretrain] [--loss weak|pose|weak+pose] [--runs 5]
+
+Prints a readable report, then one JSON line (median_s, compile_s, gflops, gflops_per_s,
+matmul_peak_gflops, load1, ...). FLOPs: XLA's cost analysis of the compiled step when available,
+and the analytic count of the networks' matrix products (forward + 2x backward) beside it.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+
+from _common import machine_load, matmul_peak_gflops, print_json, time_fn  # noqa: E402
+from featnet_jax.config import FeatNetConfig  # noqa: E402
+from featnet_jax.training import create_train_state, make_train_step  # noqa: E402
+
+
+def analytic_gflop(cfg: FeatNetConfig, clouds: int, mode: str) -> float:
+    """Matmul FLOPs of forward + backward (3x forward) for all clusters of ``clouds`` clouds."""
+    rows = clouds * cfg.num_clusters * cfg.nsample  # per-point rows
+    clusters = clouds * cfg.num_clusters
+    f = 0.0
+    if mode == "full":
+        widths = (3,) + tuple(cfg.detector_mlp)
+        f += sum(2 * rows * a * b for a, b in zip(widths[:-1], widths[1:]))
+        hw = (cfg.detector_mlp[-1],) + tuple(cfg.detector_head)
+        f += sum(2 * clusters * a * b for a, b in zip(hw[:-1], hw[1:]))
+    dw = (3,) + tuple(cfg.descriptor_mlp)
+    f += sum(2 * rows * a * b for a, b in zip(dw[:-1], dw[1:]))
+    c = cfg.descriptor_mlp[-1]
+    mid = cfg.descriptor_mid
+    f_concat_naive = 2 * rows * 2 * c * mid          # concat([h, pooled]) @ W as the paper
+    f += f_concat_naive
+    f += 2 * clusters * mid * cfg.descriptor_dim
+    return 3.0 * f / 1e9
+
+
+def synthetic_batch(rng: np.random.Generator, b: int, n: int) -> dict[str, np.ndarray]:
+    """Road-like clouds: a ground plane, two facades and poles within a 20 m radius."""
+    def cloud():
+        k = n // 4
+        ground = np.c_[rng.uniform(-20, 20, (k, 2)), rng.normal(0, 0.05, k)]
+        wall1 = np.c_[rng.uniform(-20, 20, k), np.full(k, -8.0) + rng.normal(0, .05, k),
+                      rng.uniform(0, 6, k)]
+        wall2 = np.c_[rng.uniform(-20, 20, k), np.full(k, 8.0) + rng.normal(0, .05, k),
+                      rng.uniform(0, 6, k)]
+        poles = np.c_[rng.normal(0, 0.2, (n - 3 * k, 2)) + rng.choice([-10, 0, 10], (n - 3 * k, 1)),
+                      rng.uniform(0, 4, n - 3 * k)]
+        return np.concatenate([ground, wall1, wall2, poles]).astype(np.float32)
+    anc = np.stack([cloud() for _ in range(b)])
+    return {"anchor": anc, "positive": anc + rng.normal(0, 0.02, anc.shape).astype(np.float32),
+            "negative": np.stack([cloud() for _ in range(b)]),
+            "T_pos_to_anchor": np.tile(np.eye(4, dtype=np.float32), (b, 1, 1)),
+            "has_pose": np.ones(b, bool)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--mode", default="full", choices=["full", "pretrain"])
+    ap.add_argument("--loss", default="weak", choices=["weak", "pose", "weak+pose"])
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--batch", type=int, default=6)
+    ap.add_argument("--points", type=int, default=4096)
+    args = ap.parse_args()
+
+    cfg = FeatNetConfig()
+    load_before = machine_load()
+    peak = matmul_peak_gflops()
+    state = create_train_state(jax.random.PRNGKey(0), cfg, optax.adam(1e-5))
+    batch = synthetic_batch(np.random.default_rng(0), args.batch, args.points)
+    step = make_train_step(cfg, args.mode, args.loss)
+    key = jax.random.PRNGKey(1)
+
+    t0 = time.perf_counter()
+    compiled = step.lower(state, batch, key).compile()
+    compile_s = time.perf_counter() - t0
+    xla_gflop = float("nan")
+    try:
+        ca = compiled.cost_analysis()
+        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+        xla_gflop = float(ca.get("flops", float("nan"))) / 1e9
+    except Exception:  # cost analysis is best effort
+        pass
+    gflop = analytic_gflop(cfg, 3 * args.batch, args.mode)
+
+    holder = {"state": state}
+
+    def run():
+        holder["state"], m = compiled(holder["state"], batch, key)
+        return m["loss"]
+
+    t = time_fn(run, runs=args.runs)
+    load_after = machine_load()
+    figures = {
+        "benchmark": "train_step", "mode": args.mode, "loss": args.loss,
+        "batch_triplets": args.batch, "points": args.points, "num_clusters": cfg.num_clusters,
+        "nsample": cfg.nsample, "median_s": t["median_s"], "min_s": t["min_s"],
+        "max_s": t["max_s"], "runs": t["runs"], "compile_s": compile_s,
+        "gflops": gflop, "xla_cost_gflops": xla_gflop,
+        "gflops_per_s": gflop / t["median_s"], "matmul_peak_gflops": peak,
+        "load1_before": load_before["load1"], "load1_after": load_after["load1"],
+        "cpus": load_before["cpus"], "target_s": 1.2,
+    }
+    print(f"train step ({args.mode}, loss {args.loss}), B={args.batch} triplets x "
+          f"{args.points} points, K={cfg.num_clusters}, nsample={cfg.nsample}")
+    print(f"  compile          {compile_s:8.2f} s")
+    print(f"  median of {t['runs']}      {t['median_s']:8.3f} s   (min {t['min_s']:.3f}, "
+          f"max {t['max_s']:.3f}; target <= 1.2 s)")
+    print(f"  matmul FLOPs     {gflop:8.1f} GFLOP (paper layers, fwd+bwd); XLA cost analysis "
+          f"{xla_gflop:.1f} GFLOP")
+    print(f"  achieved         {gflop / t['median_s']:8.1f} GFLOP/s  vs float32 matmul peak "
+          f"{peak:.1f} GFLOP/s")
+    print(f"  load average     {load_before['load1']:.2f} -> {load_after['load1']:.2f} on "
+          f"{load_before['cpus']} CPUs (other processes distort timings)")
+    print_json(figures)
+
+
+if __name__ == "__main__":
+    main()
