@@ -154,10 +154,10 @@ def main(argv):
     with open(out("settings.json"), "w") as fh:
         json.dump(metrics.json_safe(setting_dict), fh, indent=2)
     n = next(iter(results.values()))["num_pairs"]
-    title = (f"Registration on {FLAGS.dataset} ({n} pair trials"
-             + (f", {trials} random-yaw trials per pair" if trials > 1 else "") + ")")
+    title = (f"Registration on {FLAGS.dataset} ({n // trials} pairs"
+             + (f" x {trials} random-yaw trials" if trials > 1 else "") + ")")
     md = metrics.results_markdown(results, title, METHOD_NAMES)
-    md += (f"\nWeights: {wname}. Seed {FLAGS.seed}; clouds randomly rotated about z: "
+    md += (f"\nWeights: {wname or 'not used'}. Seed {FLAGS.seed}; clouds randomly rotated about z: "
            f"{FLAGS.rotate}, downsampled to {FLAGS.num_points} points; M = "
            f"{config.max_keypoints}, r_nms = {config.nms_radius} m, beta = {config.beta}; "
            f"RANSAC threshold {rcfg.threshold} m, cap {rcfg.max_iterations}.\n")

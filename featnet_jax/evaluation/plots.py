@@ -91,18 +91,16 @@ def plot_registration(src_points: np.ndarray, tgt_points: np.ndarray, transform:
     src_w = transform_points(T, np.asarray(src_points, np.float64))
     tgt = np.asarray(tgt_points, np.float64)
     src_w, tgt = _subsample(src_w, max_points, 1), _subsample(tgt, max_points, 2)
-    fig, axes = plt.subplots(1, 2, figsize=(13, 6))
+    fig, axes = plt.subplots(2, 1, figsize=(10, 11), height_ratios=[3, 1], layout="constrained")
     segs = None
     if src_matches is not None and tgt_matches is not None and len(src_matches):
         a = transform_points(T, np.asarray(src_matches, np.float64))
         b = np.asarray(tgt_matches, np.float64)
         inl = np.ones(len(a), bool) if inlier_mask is None else np.asarray(inlier_mask, bool)
         rng = np.random.default_rng(3)
-        sel_in = np.flatnonzero(inl)
-        sel_out = np.flatnonzero(~inl)
-        half = max_lines // 2
-        sel_in = rng.permutation(sel_in)[:max(half, max_lines - len(sel_out))]
-        sel_out = rng.permutation(sel_out)[:max_lines - len(sel_in)]
+        # inliers first; outliers are most matches, a quarter of the lines shows them
+        sel_out = rng.permutation(np.flatnonzero(~inl))[:max_lines // 4]
+        sel_in = rng.permutation(np.flatnonzero(inl))[:max_lines - len(sel_out)]
         segs = (a, b, sel_in, sel_out, int(inl.sum()), int((~inl).sum()))
     for ax, (i, j, name) in zip(axes, [(0, 1, "top view (x-y)"), (0, 2, "side view (x-z)")]):
         ax.scatter(tgt[:, i], tgt[:, j], s=0.3, c="tab:blue", alpha=0.5, label="target",
@@ -111,13 +109,18 @@ def plot_registration(src_points: np.ndarray, tgt_points: np.ndarray, transform:
                    label="source (aligned)", rasterized=True)
         if segs is not None:
             a, b, sel_in, sel_out, n_in, n_out = segs
-            for sel, colour, lab in [(sel_out, "red", f"outlier matches ({n_out})"),
-                                     (sel_in, "green", f"inlier matches ({n_in})")]:
+            for sel, colour, lab, lw in [
+                    (sel_out, "red", f"outlier matches ({n_out}, {len(sel_out)} drawn)", 0.5),
+                    (sel_in, "limegreen", f"inlier matches ({n_in}, {len(sel_in)} drawn)", 1.2)]:
                 if len(sel):
                     lines = np.stack([a[sel][:, [i, j]], b[sel][:, [i, j]]], axis=1)
-                    ax.add_collection(LineCollection(lines, colors=colour, lw=0.7, alpha=0.8,
+                    ax.add_collection(LineCollection(lines, colors=colour, lw=lw, alpha=0.8,
                                                      label=lab))
-        ax.set_aspect("equal", adjustable="datalim")
+            if len(sel_in):   # aligned inliers are short lines: mark their ends
+                ax.scatter(b[sel_in, i], b[sel_in, j], s=14, facecolors="none",
+                           edgecolors="green", linewidths=0.8)
+        ax.set_aspect("equal", adjustable="box")
+        ax.autoscale_view()
         ax.set_title(name)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)" if j == 1 else "z (m)")
@@ -141,10 +144,10 @@ def plot_attention(points: np.ndarray, attention: np.ndarray, path: str | os.Pat
         idx = np.random.default_rng(0).choice(len(points), max_points, replace=False)
         points, att = points[idx], att[idx]
     order = np.argsort(att)  # high attention drawn last (on top)
-    fig, axes = plt.subplots(1, 2, figsize=(13, 6))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 6), layout="constrained")
     sc = axes[0].scatter(points[order, 0], points[order, 1], c=att[order], s=1.0, cmap="inferno",
                          rasterized=True)
-    fig.colorbar(sc, ax=axes[0], fraction=0.046, pad=0.04, label="attention")
+    fig.colorbar(sc, ax=axes[0], shrink=0.8, label="attention")
     axes[0].set_title("attention")
     zorder = np.argsort(points[:, 2])
     axes[1].scatter(points[zorder, 0], points[zorder, 1], c=points[zorder, 2], s=0.5,
