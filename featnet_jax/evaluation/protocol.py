@@ -607,7 +607,7 @@ def save_features(out_dir: str | os.PathLike, features: Sequence[Features],
     clashing stems get ``_0``, ``_1`` suffixes. Returns the paths written."""
     from featnet_jax.io import write_bin
 
-    stems = [Path(n).stem.split(" ")[0] for n in names]
+    stems = [Path(n).stem for n in names]
     if len(set(stems)) < len(stems):
         stems = [f"{s}_{i}" for i, s in enumerate(stems)]
     paths = []
