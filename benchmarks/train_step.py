@@ -98,13 +98,16 @@ def main() -> None:
         holder["state"], m = compiled(holder["state"], batch, key)
         return m["loss"]
 
+    cpu0 = time.process_time()
     t = time_fn(run, runs=args.runs)
+    cpu_per_step = (time.process_time() - cpu0) / (args.runs + 1)  # process CPU seconds a step
     load_after = machine_load()
     figures = {
         "benchmark": "train_step", "mode": args.mode, "loss": args.loss,
         "batch_triplets": args.batch, "points": args.points, "num_clusters": cfg.num_clusters,
         "nsample": cfg.nsample, "median_s": t["median_s"], "min_s": t["min_s"],
         "max_s": t["max_s"], "runs": t["runs"], "compile_s": compile_s,
+        "cpu_s_per_step": cpu_per_step,
         "gflops": gflop, "xla_cost_gflops": xla_gflop,
         "gflops_per_s": gflop / t["median_s"], "matmul_peak_gflops": peak,
         "load1_before": load_before["load1"], "load1_after": load_after["load1"],
@@ -115,6 +118,7 @@ def main() -> None:
     print(f"  compile          {compile_s:8.2f} s")
     print(f"  median of {t['runs']}      {t['median_s']:8.3f} s   (min {t['min_s']:.3f}, "
           f"max {t['max_s']:.3f}; target <= 1.2 s)")
+    print(f"  CPU time a step  {cpu_per_step:8.3f} s   (all threads; less sensitive to load)")
     print(f"  matmul FLOPs     {gflop:8.1f} GFLOP (paper layers, fwd+bwd); XLA cost analysis "
           f"{xla_gflop:.1f} GFLOP")
     print(f"  achieved         {gflop / t['median_s']:8.1f} GFLOP/s  vs float32 matmul peak "
