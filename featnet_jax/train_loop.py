@@ -322,20 +322,23 @@ def _descriptor_from(path: Path, state):
     return state.replace(params=params, batch_stats=stats)
 
 
-_INITIAL_STATES: dict = {}
+_INITIAL_VARIABLES: dict = {}
 
 
-def _initial_state(cfg: FeatNetConfig, key, tx, num_points: int, cache_key: tuple):
-    """``training.create_train_state``, memoised per process (host copy): its initialisation is
-    compiled anew on every call, which dominates short runs and tests that restart in-process."""
+def _initial_state(cfg: FeatNetConfig, key, tx, num_points: int):
+    """``training.create_train_state(key, cfg, tx, num_points)``, its variables memoised per
+    process (host copies): the initialisation is compiled anew on every call, which dominates
+    short runs and tests that restart in-process. The optimiser state is made fresh by ``tx``."""
     from featnet_jax.training import create_train_state
-    k = (cfg, tuple(np.asarray(jax.random.key_data(key)).ravel().tolist()), num_points, cache_key)
-    if k not in _INITIAL_STATES:
-        while len(_INITIAL_STATES) >= 4:
-            _INITIAL_STATES.pop(next(iter(_INITIAL_STATES)))
-        _INITIAL_STATES[k] = jax.device_get(create_train_state(key, cfg, tx, num_points))
-    host = _INITIAL_STATES[k]
-    return host.replace(tx=tx)
+    k = (cfg, tuple(np.asarray(jax.random.key_data(key)).ravel().tolist()), num_points)
+    if k not in _INITIAL_VARIABLES:
+        while len(_INITIAL_VARIABLES) >= 4:
+            _INITIAL_VARIABLES.pop(next(iter(_INITIAL_VARIABLES)))
+        _INITIAL_VARIABLES[k] = jax.device_get(create_train_state(key, cfg, tx, num_points))
+    host = _INITIAL_VARIABLES[k]
+    params = jax.tree_util.tree_map(jnp.asarray, host.params)
+    return host.replace(step=0, params=params, tx=tx, opt_state=tx.init(params),
+                        batch_stats=jax.tree_util.tree_map(jnp.asarray, host.batch_stats))
 
 
 @functools.lru_cache(maxsize=8)
@@ -363,8 +366,7 @@ def _run_phase(config, workdir: Path, phase: str, num_steps: int, offset: int, d
     tx, schedule = make_optimizer(config.optimizer, num_steps)
     init_key, base_rng = jax.random.split(
         jax.random.fold_in(jax.random.key(int(config.seed)), PHASES.index(phase)))
-    state = _initial_state(cfg, init_key, tx, int(config.num_points),
-                           (phase, config.optimizer.to_json(), num_steps, int(config.seed)))
+    state = _initial_state(cfg, init_key, tx, int(config.num_points))
     meta = {"phase": phase, "num_steps": int(num_steps),
             "model_config": json.loads(json.dumps(cfg.to_dict())), "loss": loss_name}
 

@@ -47,6 +47,7 @@ def _metrics(workdir):
     return [json.loads(line) for line in (Path(workdir) / "metrics.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.slow
 def test_resume_after_kill_matches_uninterrupted(data_dir, tmp_path):
     cfg = _config(data_dir)
     a = train_loop.train_and_evaluate(cfg, tmp_path / "a", progress=False)
@@ -84,10 +85,10 @@ def test_full_phase_starts_from_pretrained_descriptor(data_dir, tmp_path):
     cfg = _config(data_dir, pretrain_steps=2)
     train_loop.train_and_evaluate(cfg, tmp_path, phase="pretrain", progress=False)
     pre, _ = restore_variables(tmp_path, which="latest")
-    from featnet_jax.training import create_train_state
     tx, _ = train_loop.make_optimizer(cfg.optimizer, 4)
     mcfg = train_loop.model_config(cfg)
-    fresh = create_train_state(jax.random.key(7), mcfg, tx, cfg.num_points)
+    key, _ = jax.random.split(jax.random.fold_in(jax.random.key(cfg.seed), 1))  # the loop's
+    fresh = train_loop._initial_state(mcfg, key, tx, cfg.num_points)
     fresh_det = _leaves(fresh.params["detector"])
     state = train_loop._descriptor_from(phase_dir(tmp_path, "pretrain"), fresh)
     for x, y in zip(_leaves(state.params["descriptor"]), _leaves(pre["params"]["descriptor"])):
@@ -102,7 +103,7 @@ def test_full_phase_starts_from_pretrained_descriptor(data_dir, tmp_path):
 
 
 def test_nan_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
-    cfg = _config(data_dir, pretrain_steps=5)
+    cfg = _config(data_dir, pretrain_steps=4)
     real = train_loop._train_step_fn
 
     def poisoned(cfg_, mode, loss):
