@@ -48,6 +48,8 @@ def get_base_config() -> ml_collections.ConfigDict:
     # Loss: "weak" (paper, GPS triplets), "pose", "weak+pose" (need exact poses: synthetic data).
     c.loss = "weak"
     c.pretrain_loss = ""          # loss of phase 1 ("": same as c.loss)
+    c.init_from = ""              # phase 2: take the descriptor from this run's workdir (or
+                                  # checkpoint folder); "": this workdir's pretrain phase
 
     c.optimizer = ml_collections.ConfigDict()
     c.optimizer.name = "adam"     # adam | adamw | sgd
