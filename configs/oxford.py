@@ -50,6 +50,8 @@ def get_base_config() -> ml_collections.ConfigDict:
     c.pretrain_loss = ""          # loss of phase 1 ("": same as c.loss)
     c.init_from = ""              # phase 2: take the descriptor from this run's workdir (or
                                   # checkpoint folder); "": this workdir's pretrain phase
+    c.init_parts = "descriptor"   # what init_from gives phase 2: "descriptor" (paper: detector
+                                  # fresh) or "all" (continue a run under a changed setting)
 
     c.optimizer = ml_collections.ConfigDict()
     c.optimizer.name = "adam"     # adam | adamw | sgd

@@ -28,7 +28,10 @@ class FeatNetConfig:
       bn_epsilon: BatchNorm epsilon (1e-3).
       margin: triplet-loss margin gamma (0.2).
       use_attention: weight the alignment loss by detector attention (False in pretraining).
-      use_rotation: rotate clusters by the detector orientation (False in pretraining).
+      use_rotation: rotate clusters into a canonical yaw before the descriptor (False in
+        pretraining).
+      orientation: where that yaw comes from: "learned" (the paper: the detector's orientation
+        head) or "pca" (principal axis of the cluster's x-y spread; featnet_jax/orientation.py).
       nms_radius: r_nms, metres (Oxford/KITTI 0.5; ETH 0.3).
       nms_neighbors: neighbours looked at by NMS (original: 50 nearest within r_nms).
       beta: drop keypoints whose attention < beta * max attention (0.01).
@@ -56,6 +59,7 @@ class FeatNetConfig:
     margin: float = 0.2
     use_attention: bool = True
     use_rotation: bool = True
+    orientation: str = "learned"
     nms_radius: float = 0.5
     nms_neighbors: int = 50
     beta: float = 0.01

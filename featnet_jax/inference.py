@@ -29,8 +29,9 @@ import jax.numpy as jnp
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.errors import PointCloudError
 from featnet_jax.features import Features
-from featnet_jax.grouping import ball_query, group_points
+from featnet_jax.grouping import ball_query, group_points, rotate_z
 from featnet_jax.model import FeatNet
+from featnet_jax.orientation import cluster_angles
 
 __all__ = ["nms", "detect_and_describe", "detect", "ball_query_pruned"]
 
@@ -370,13 +371,15 @@ def _detect_and_describe(variables, points, key, config: FeatNetConfig) -> Featu
     points = points.astype(jnp.float32)
     # centre the cloud: (p - c) / r is unchanged, the first layer's A(p) - A(c) loses less
     pc = points - jnp.mean(points, axis=0)
-    idx, _ = ball_query_pruned(pc, pc, config.radius, config.nsample, key,
-                               chunk_size=config.chunk_size)
+    idx, counts = ball_query_pruned(pc, pc, config.radius, config.nsample, key,
+                                    chunk_size=config.chunk_size)
     attention, orientation = _detect_all(variables, pc, idx, config)
     keep = nms(pc, attention, config.nms_radius, config.nms_neighbors)
     kp, scores, mask = _select(attention, keep, config.beta, config.max_keypoints)
-    angles = orientation[kp]
-    grouped = group_points(pc, pc[kp], idx[kp], config.radius, angles=angles)
+    local = group_points(pc, pc[kp], idx[kp], config.radius)
+    angles = cluster_angles(orientation[kp], local, counts[kp], config.orientation,
+                            config.use_rotation)
+    grouped = rotate_z(local, -angles[:, None])
     desc = FeatNet(config).apply(variables, grouped, False, method=FeatNet.describe)
     m = mask[:, None]
     return Features(keypoints=jnp.where(m, points[kp], 0.0),

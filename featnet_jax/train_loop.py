@@ -166,11 +166,13 @@ def _describe_fn(config: FeatNetConfig, rotate: bool):
     as ``grouping.group_points``)."""
     from featnet_jax.grouping import rotate_z
     from featnet_jax.model import FeatNet
+    from featnet_jax.orientation import cluster_angles
     model = FeatNet(config)
 
     def describe(variables, grouped):
         if rotate:
-            _, theta = model.apply(variables, grouped, False, method=FeatNet.detect)
+            _, learned = model.apply(variables, grouped, False, method=FeatNet.detect)
+            theta = cluster_angles(learned, grouped, None, config.orientation)
             grouped = rotate_z(grouped, -theta[..., None])
         return model.apply(variables, grouped, False, method=FeatNet.describe)
 
@@ -304,18 +306,23 @@ def _finite(scalars: dict[str, float]) -> bool:
     return all(math.isfinite(v) for v in scalars.values())
 
 
-def _descriptor_from(path: Path, state):
-    """``state`` with the descriptor's parameters and BN statistics of the run at ``path``."""
+def _descriptor_from(path: Path, state, parts: str = "descriptor"):
+    """``state`` with the parameters and BN statistics of the run at ``path``: the descriptor's
+    (``parts="descriptor"``, the paper's phase 2), or the whole network's (``parts="all"``, to
+    continue a run under a changed setting such as ``model.orientation``)."""
+    if parts not in ("descriptor", "all"):
+        raise CheckpointError(f"init_parts must be 'descriptor' or 'all', got {parts!r}")
     variables, _ = restore_variables(path, which="latest")
     params = dict(state.params)
     stats = dict(state.batch_stats)
-    params["descriptor"] = variables["params"]["descriptor"]
-    if "descriptor" in variables["batch_stats"]:
-        stats["descriptor"] = variables["batch_stats"]["descriptor"]
-    fresh = jax.tree_util.tree_map(np.shape, state.params["descriptor"])
-    loaded = jax.tree_util.tree_map(np.shape, params["descriptor"])
+    for name in (("descriptor",) if parts == "descriptor" else tuple(params)):
+        params[name] = variables["params"][name]
+        if name in variables["batch_stats"]:
+            stats[name] = variables["batch_stats"][name]
+    fresh = jax.tree_util.tree_map(np.shape, state.params)
+    loaded = jax.tree_util.tree_map(np.shape, params)
     if fresh != loaded:
-        raise CheckpointError(f"{path}: the descriptor of that run does not fit this config "
+        raise CheckpointError(f"{path}: the {parts} of that run does not fit this config "
                               f"(different descriptor_dim or layer widths)")
     params = jax.tree_util.tree_map(jnp.asarray, params)
     stats = jax.tree_util.tree_map(jnp.asarray, stats)
@@ -383,8 +390,10 @@ def _run_phase(config, workdir: Path, phase: str, num_steps: int, offset: int, d
             src = config.get("init_from") or ""
             src = Path(src) if src else phase_dir(workdir, "pretrain")
             if src.exists() and (not src.is_dir() or any(src.iterdir())):
-                state = _descriptor_from(src, state)
-                log.info("full: descriptor initialised from %s, detector fresh", src)
+                parts = config.get("init_parts") or "descriptor"
+                state = _descriptor_from(src, state, parts)
+                log.info("full: %s initialised from %s%s", parts, src,
+                         ", detector fresh" if parts == "descriptor" else "")
             else:
                 log.warning("full: no pretrain checkpoint in %s; the descriptor starts from "
                             "random weights", src)

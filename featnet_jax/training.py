@@ -26,9 +26,10 @@ import optax
 from flax.training import train_state
 
 from featnet_jax.config import FeatNetConfig
-from featnet_jax.grouping import ball_query, group_points
+from featnet_jax.grouping import ball_query, group_points, rotate_z
 from featnet_jax.loss import alignment_triplet_loss, pose_contrastive_loss
 from featnet_jax.model import FeatNet
+from featnet_jax.orientation import cluster_angles
 from featnet_jax.sampling import farthest_point_sample
 
 MODES = ("pretrain", "full")
@@ -67,16 +68,15 @@ def _clusters(points, centres, key, config):
     return group_points(points, centres, idx, config.radius), cnt
 
 
-def _forward(module: FeatNet, grouped, use_detector: bool):
-    """grouped (C, K, ns, 3) -> attention (C, K) or None, orientation or None, desc (C, K, d)."""
+def _forward(module: FeatNet, grouped, counts, use_detector: bool, orientation: str):
+    """grouped (C, K, ns, 3), counts (C, K) -> attention (C, K) or None, angle (C, K) or None,
+    descriptors (C, K, d)."""
     if not use_detector:
         return None, None, module.describe(grouped, True)
-    att, ori = module.detect(grouped, True)
-    # rotate each cluster by R(-orientation) into its canonical frame (REFERENCE.md Descriptor)
-    c, s = jnp.cos(ori)[..., None], jnp.sin(ori)[..., None]
-    x, y = grouped[..., 0], grouped[..., 1]
-    canon = jnp.stack([c * x + s * y, -s * x + c * y, grouped[..., 2]], axis=-1)
-    return att, ori, module.describe(canon, True)
+    att, learned = module.detect(grouped, True)
+    ang = cluster_angles(learned, grouped, counts, orientation)
+    # rotate each cluster by R(-angle) into its canonical frame (REFERENCE.md Descriptor)
+    return att, ang, module.describe(rotate_z(grouped, -ang[..., None]), True)
 
 
 def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *,
@@ -132,7 +132,8 @@ def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *
         variables = {"params": params, "batch_stats": state.batch_stats}
         (att, _, desc), upd = state.apply_fn(
             variables, grouped, use_detector,
-            method=lambda m, g, u: _forward(m, g, u), mutable=["batch_stats"])
+            method=lambda m, g, u: _forward(m, g, counts, u, config.orientation),
+            mutable=["batch_stats"])
         fa, fp, fn = desc[:b], desc[b:2 * b], desc[2 * b:]
         total = jnp.float32(0.0)
         metrics = {}

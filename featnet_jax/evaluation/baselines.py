@@ -164,12 +164,13 @@ def _describe_at_jit(variables, points, keypoints, key, config: FeatNetConfig):
     from featnet_jax.model import FeatNet
     model = FeatNet(config)
     k_det, k_desc = (None, None) if key is None else tuple(jax.random.split(key))
-    idx, _ = ball_query(points, keypoints, config.radius, config.nsample, key=k_det,
-                        chunk_size=config.chunk_size)
+    from featnet_jax.orientation import cluster_angles
+    idx, counts = ball_query(points, keypoints, config.radius, config.nsample, key=k_det,
+                             chunk_size=config.chunk_size)
     grouped = group_points(points, keypoints, idx, config.radius)
-    attention, orientation = model.apply(variables, grouped, False, method=FeatNet.detect)
-    if not config.use_rotation:
-        orientation = jnp.zeros_like(orientation)
+    attention, learned = model.apply(variables, grouped, False, method=FeatNet.detect)
+    orientation = cluster_angles(learned, grouped, counts, config.orientation,
+                                 config.use_rotation)
     canon = group_points(points, keypoints, idx, config.radius, angles=orientation)
     desc = model.apply(variables, canon, False, method=FeatNet.describe)
     return desc, attention, orientation
