@@ -99,3 +99,32 @@ def test_mismatched_structure(tmp_path):
     with pytest.raises(CheckpointError, match="does not fit"):
         c.restore(1, other)
     c.close()
+
+
+def test_export_weights_cli_writes_loadable_weights(tmp_path):
+    """experiments.export_weights: a run's checkpoint -> the msgpack + JSON pair that ships."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from featnet_jax import pretrained
+
+    cfg = FeatNetConfig(nsample=8, orientation="pca")
+    c = PhaseCheckpointer(phase_dir(tmp_path / "run", "full"), async_save=False)
+    state = _state(2)
+    c.save(7, state, jax.random.key(0), {"phase": "full", "model_config": cfg.to_dict()})
+    c.close()
+    repo = Path(__file__).resolve().parents[1]
+    out = tmp_path / "weights"
+    r = subprocess.run([sys.executable, "-m", "experiments.export_weights",
+                        f"--workdir={tmp_path / 'run'}", f"--out={out}", "--note=test"],
+                       cwd=repo, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    variables, config = pretrained.load_variables(out, check=False)
+    assert config == cfg
+    np.testing.assert_array_equal(_leaves(variables["params"])[0], _leaves(state.params)[0])
+    assert pretrained.read_metadata(out)["note"] == "test"
+    r = subprocess.run([sys.executable, "-m", "experiments.export_weights",
+                        f"--workdir={tmp_path / 'missing'}", f"--out={out}"],
+                       cwd=repo, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "not found" in r.stderr and "Traceback" not in r.stderr
