@@ -14,48 +14,9 @@ import pytest
 
 from featnet_jax.geometry import make_transform, matrix_to_quat, rotation_z
 
-REPO = Path(__file__).resolve().parents[1]
-EXAMPLE = REPO.parent / "shared" / "data" / "3dfeatnet_example"
+from _cli import CACHE, EXAMPLE, REPO, run_cli
 KEYS = {"num_pairs", "success_rate", "rte_mean", "rte_std", "rre_mean", "rre_std", "rte_mean_all",
         "rre_mean_all", "avg_iterations", "time_per_cloud_s", "precision_1m"}
-
-
-CACHE = {}
-
-
-def run_cli(module: str, *args: str) -> subprocess.CompletedProcess:
-    """``python -m experiments.<module>``; a compilation cache shared by this session's runs."""
-    return subprocess.run([sys.executable, "-m", f"experiments.{module}", *args], cwd=REPO,
-                          capture_output=True, text=True, timeout=900,
-                          env=dict(os.environ, JAX_PLATFORMS="cpu", **CACHE))
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _compilation_cache(tmp_path_factory):
-    CACHE.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ.get(
-        "JAX_COMPILATION_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "jax_cache")))
-
-
-def _variables():
-    import jax
-    import jax.numpy as jnp
-
-    from featnet_jax.config import FeatNetConfig
-    from featnet_jax.model import FeatNet
-
-    cfg = FeatNetConfig()
-    return FeatNet(cfg).init(jax.random.PRNGKey(0), jnp.zeros((1, 8, cfg.nsample, 3)), False), cfg
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> str:
-    from featnet_jax import pretrained
-
-    v, cfg = _variables()
-    d = tmp_path_factory.mktemp("weights")
-    pretrained.save_variables(d, v, cfg)
-    return str(d)
-
 
 @pytest.fixture(scope="module")
 def layout(tmp_path_factory) -> Path:

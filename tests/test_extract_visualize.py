@@ -1,50 +1,11 @@
 """experiments.extract (over 2 forced host devices) and experiments.visualize, via subprocess."""
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-EXAMPLE = REPO.parent / "shared" / "data" / "3dfeatnet_example"
-
-
-CACHE = {}
-
-
-def run_cli(module: str, *args: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    """``python -m experiments.<module>``; a compilation cache shared by this session's runs."""
-    e = dict(os.environ, JAX_PLATFORMS="cpu", **CACHE)
-    e.update(env or {})
-    return subprocess.run([sys.executable, "-m", f"experiments.{module}", *args], cwd=REPO,
-                          capture_output=True, text=True, timeout=900, env=e)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _compilation_cache(tmp_path_factory):
-    CACHE.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ.get(
-        "JAX_COMPILATION_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "jax_cache")))
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> str:
-    import jax
-    import jax.numpy as jnp
-
-    from featnet_jax import pretrained
-    from featnet_jax.config import FeatNetConfig
-    from featnet_jax.model import FeatNet
-
-    cfg = FeatNetConfig()
-    v = FeatNet(cfg).init(jax.random.PRNGKey(0), jnp.zeros((1, 8, cfg.nsample, 3)), False)
-    d = tmp_path_factory.mktemp("weights")
-    pretrained.save_variables(d, v, cfg)
-    return str(d)
-
+from _cli import EXAMPLE, run_cli
 
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory):

@@ -5,49 +5,12 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-EXAMPLE = REPO.parent / "shared" / "data" / "3dfeatnet_example"
+from _cli import CACHE, EXAMPLE, REPO, run_cli
 SMALL = ["--max_keypoints=64", "--ransac_max_iterations=1000"]
-
-
-CACHE = {}
-
-
-def run_cli(module: str, *args: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    """``python -m experiments.<module>``; a compilation cache shared by this session's runs."""
-    e = dict(os.environ, JAX_PLATFORMS="cpu", **CACHE)
-    e.update(env or {})
-    return subprocess.run([sys.executable, "-m", f"experiments.{module}", *args], cwd=REPO,
-                          capture_output=True, text=True, timeout=900, env=e)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _compilation_cache(tmp_path_factory):
-    CACHE.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ.get(
-        "JAX_COMPILATION_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "jax_cache")))
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> str:
-    """Randomly initialised FeatNet variables saved with pretrained.save_variables."""
-    import jax
-    import jax.numpy as jnp
-
-    from featnet_jax import pretrained
-    from featnet_jax.config import FeatNetConfig
-    from featnet_jax.model import FeatNet
-
-    cfg = FeatNetConfig()
-    v = FeatNet(cfg).init(jax.random.PRNGKey(0), jnp.zeros((1, 8, cfg.nsample, 3)), False)
-    d = tmp_path_factory.mktemp("weights")
-    pretrained.save_variables(d, v, cfg)
-    return str(d)
-
 
 @pytest.fixture(scope="module")
 def clouds(tmp_path_factory):

@@ -1,6 +1,5 @@
 """The jitted train step: overfitting a tiny synthetic triplet set, modes, losses, state."""
 import jax
-import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest

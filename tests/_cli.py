@@ -1,0 +1,32 @@
+"""Shared helpers of the command-line tests: run an entry point in a subprocess with a JAX
+compilation cache shared by the test session, and randomly initialised weights on disk."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLE = REPO.parent / "shared" / "data" / "3dfeatnet_example"
+CACHE: dict[str, str] = {}
+
+
+def run_cli(module: str, *args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    """``python -m experiments.<module> args...`` from the repository root."""
+    e = dict(os.environ, JAX_PLATFORMS="cpu", **CACHE)
+    e.update(env or {})
+    return subprocess.run([sys.executable, "-m", f"experiments.{module}", *args], cwd=REPO,
+                          capture_output=True, text=True, timeout=900, env=e)
+
+
+def random_variables():
+    """Randomly initialised FeatNet variables and their (default) config."""
+    import jax
+    import jax.numpy as jnp
+
+    from featnet_jax.config import FeatNetConfig
+    from featnet_jax.model import FeatNet
+
+    cfg = FeatNetConfig()
+    return FeatNet(cfg).init(jax.random.PRNGKey(0), jnp.zeros((1, 8, cfg.nsample, 3)), False), cfg
