@@ -20,3 +20,17 @@ def run_main(main: Callable[[list[str]], int | None]) -> None:
             sys.exit(2)
 
     app.run(wrapped)
+
+
+def define_model_flags() -> None:
+    """The weights and inference flags shared by register, evaluate, extract and visualize
+    (``None`` keeps the value of the weights' config; protocol.inference_config applies them)."""
+    from absl import flags
+
+    flags.DEFINE_string("checkpoint", None, "Weights: a .msgpack file / weights folder, or a "
+                        "training workdir (Orbax checkpoints). Default: the shipped weights.")
+    flags.DEFINE_float("nms_radius", None, "Non-maximum suppression radius r_nms, metres "
+                       "(default from the weights' config: 0.5).")
+    flags.DEFINE_float("beta", None, "Drop keypoints with attention < beta * max attention "
+                       "(default from the weights' config: 0.01).")
+    flags.DEFINE_integer("max_keypoints", None, "Keypoints kept per cloud, M (default 1024).")

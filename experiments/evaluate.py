@@ -41,7 +41,7 @@ import warnings
 
 from absl import flags, logging
 
-from experiments._cli import run_main
+from experiments._cli import define_model_flags, run_main
 
 FLAGS = flags.FLAGS
 flags.DEFINE_enum("task", "registration", ["registration", "descriptors"],
@@ -59,12 +59,7 @@ flags.DEFINE_integer("trials", None, "Random rotation/downsampling trials per pa
 flags.DEFINE_integer("seed", 0, "Seed of the whole evaluation.")
 flags.DEFINE_integer("num_points", 16384, "Points per cloud after random downsampling.")
 flags.DEFINE_bool("rotate", True, "Rotate each cloud by a random yaw (the paper's protocol).")
-flags.DEFINE_string("checkpoint", None, "Weights (.msgpack / weights folder / training "
-                    "workdir); default: the shipped weights.")
-flags.DEFINE_float("nms_radius", None, "r_nms, metres (default from the weights' config).")
-flags.DEFINE_float("beta", None, "Attention threshold beta (default from the config).")
-flags.DEFINE_integer("max_keypoints", None, "Keypoints per cloud M, for every method "
-                     "(default 1024).")
+define_model_flags()
 flags.DEFINE_float("ransac_threshold", 1.0, "RANSAC inlier threshold, metres.")
 flags.DEFINE_integer("ransac_max_iterations", 10_000, "RANSAC iteration cap.")
 flags.DEFINE_bool("progress", True, "Show a progress bar.")

@@ -20,18 +20,14 @@ import warnings
 
 from absl import flags, logging
 
-from experiments._cli import run_main
+from experiments._cli import define_model_flags, run_main
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("data_dir", None, "Folder of point clouds (.bin .npy .ply .pcd .csv .xyz "
                     ".txt; not recursive).")
 flags.DEFINE_string("output_dir", None, "Folder for the feature files.")
 flags.DEFINE_integer("cols", None, "Columns of float32 .bin files (3, 4 or 6; default 6).")
-flags.DEFINE_string("checkpoint", None, "Weights (.msgpack / weights folder / training "
-                    "workdir); default: the shipped weights.")
-flags.DEFINE_float("nms_radius", None, "r_nms, metres (default from the weights' config).")
-flags.DEFINE_float("beta", None, "Attention threshold beta (default from the config).")
-flags.DEFINE_integer("max_keypoints", None, "Keypoints per cloud M (default 1024).")
+define_model_flags()
 flags.DEFINE_integer("num_points", 0, "Randomly downsample each cloud to this many points first "
                      "(0: all points).")
 flags.DEFINE_integer("seed", 0, "Seed of the downsampling.")

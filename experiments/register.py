@@ -33,18 +33,13 @@ from pathlib import Path
 
 from absl import flags, logging
 
-from experiments._cli import run_main
+from experiments._cli import define_model_flags, run_main
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("src", None, "Source point cloud (mapped into the target's frame).")
 flags.DEFINE_string("tgt", None, "Target point cloud.")
 flags.DEFINE_integer("cols", None, "Columns of a float32 .bin file (3, 4 or 6; default 6).")
-flags.DEFINE_string("checkpoint", None, "Weights: a .msgpack file / weights folder, or a training "
-                    "workdir (Orbax checkpoints). Default: the weights shipped in the package.")
-flags.DEFINE_float("nms_radius", None, "Non-maximum suppression radius r_nms, metres "
-                   "(default from the weights' config: 0.5).")
-flags.DEFINE_float("beta", None, "Drop keypoints with attention < beta * max (default 0.01).")
-flags.DEFINE_integer("max_keypoints", None, "Keypoints kept per cloud, M (default 1024).")
+define_model_flags()
 flags.DEFINE_float("ransac_threshold", 1.0, "RANSAC inlier threshold, metres.")
 flags.DEFINE_integer("ransac_max_iterations", 10_000, "RANSAC iteration cap.")
 flags.DEFINE_integer("seed", 0, "Seed of RANSAC (and of the demo pair).")

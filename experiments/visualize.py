@@ -14,17 +14,13 @@ import warnings
 
 from absl import flags, logging
 
-from experiments._cli import run_main
+from experiments._cli import define_model_flags, run_main
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("cloud", None, "Point cloud file (.bin .npy .ply .pcd .csv .xyz .txt).")
 flags.DEFINE_string("out", "attention.png", "Output image.")
 flags.DEFINE_integer("cols", None, "Columns of a float32 .bin file (3, 4 or 6; default 6).")
-flags.DEFINE_string("checkpoint", None, "Weights (.msgpack / weights folder / training "
-                    "workdir); default: the shipped weights.")
-flags.DEFINE_float("nms_radius", None, "r_nms, metres (default from the weights' config).")
-flags.DEFINE_float("beta", None, "Attention threshold beta (default from the config).")
-flags.DEFINE_integer("max_keypoints", None, "Keypoints M (default 1024).")
+define_model_flags()
 flags.DEFINE_integer("num_points", 0, "Randomly downsample the cloud to this many points first "
                      "(0: all points).")
 flags.DEFINE_integer("seed", 0, "Seed of the downsampling.")

@@ -362,16 +362,24 @@ def pedestrian(mb, rng, base) -> None:
     cylinder(mb, base, rng.uniform(0.2, 0.3), rng.uniform(1.5, 1.9), 6)
 
 
+def _segment(p0, p1, min_length: float):
+    """xy segment -> (start (2,), unit direction t, left normal n, length L), or None if shorter
+    than ``min_length`` metres."""
+    p0 = np.asarray(p0, dtype=np.float64)[:2]
+    d = np.asarray(p1, dtype=np.float64)[:2] - p0
+    L = float(np.linalg.norm(d))
+    if L < min_length:
+        return None
+    t = d / L
+    return p0, t, np.array([-t[1], t[0]]), L
+
+
 def fence(mb, p0, p1, z0, height: float, post_step: float = 2.0) -> None:
     """Posts and two rails from ``p0`` to ``p1`` (xy) standing at ``z0``."""
-    p0 = np.asarray(p0, dtype=np.float64)[:2]
-    p1 = np.asarray(p1, dtype=np.float64)[:2]
-    d = p1 - p0
-    L = float(np.linalg.norm(d))
-    if L < 0.5:
+    seg = _segment(p0, p1, min_length=0.5)
+    if seg is None:
         return
-    t = d / L
-    n = np.array([-t[1], t[0]])
+    p0, t, n, L = seg
     for u in np.arange(0, L + 1e-6, post_step):
         frame_box(mb, p0, t, n, u - 0.04, u + 0.04, -0.04, 0.04, z0, z0 + height)
     for zr in (0.35 * height, 0.9 * height):
@@ -379,14 +387,11 @@ def fence(mb, p0, p1, z0, height: float, post_step: float = 2.0) -> None:
 
 
 def wall(mb, p0, p1, z0, height: float, thickness: float = 0.3) -> None:
-    p0 = np.asarray(p0, dtype=np.float64)[:2]
-    p1 = np.asarray(p1, dtype=np.float64)[:2]
-    d = p1 - p0
-    L = float(np.linalg.norm(d))
-    if L < 0.3:
+    """A solid wall from ``p0`` to ``p1`` (xy) standing at ``z0`` (footing 0.3 m below)."""
+    seg = _segment(p0, p1, min_length=0.3)
+    if seg is None:
         return
-    t = d / L
-    n = np.array([-t[1], t[0]])
+    p0, t, n, L = seg
     frame_box(mb, p0, t, n, 0, L, -thickness / 2, thickness / 2, z0 - 0.3, z0 + height)
 
 
