@@ -38,6 +38,8 @@ class FeatNetConfig:
       max_keypoints: M, strongest keypoints kept (1024).
       chunk_size: centres processed per chunk at inference (memory bound, no effect on results).
       min_points: fewest valid points a cloud must have to be processed.
+      pool_chunk_rows: rows per step of the chunked widest layers in training
+        (``model.pooled_dense``; speed and memory only, no effect on results).
       pose_weight: weight of the pose-supervised contrastive term (loss "weak+pose"; not in the
         paper: synthetic data only).
       pose_pos_margin, pose_neg_margin: its margins in descriptor distance (FCGF's 0.1 / 1.4).
@@ -66,6 +68,7 @@ class FeatNetConfig:
     max_keypoints: int = 1024
     chunk_size: int = 2048
     min_points: int = 64
+    pool_chunk_rows: int = 4096
     pose_weight: float = 1.0
     pose_pos_margin: float = 0.1
     pose_neg_margin: float = 1.4

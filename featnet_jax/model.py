@@ -17,7 +17,8 @@ Implementation notes (no effect on the function computed):
 """
 from __future__ import annotations
 
-from typing import Sequence
+import math
+from typing import NamedTuple, Sequence
 
 import flax.linen as nn
 import jax
@@ -26,6 +27,77 @@ import jax.numpy as jnp
 from featnet_jax.config import FeatNetConfig
 
 _INIT = nn.initializers.variance_scaling(2.0, "fan_in", "truncated_normal")  # He init
+
+
+class PooledMoments(NamedTuple):
+    """What a pooled BatchNorm layer needs of its input ``y (..., P, C)``.
+
+    max, min: (..., C) over the P points of each group; mean, meansq: (C,) ``E[y]`` and
+    ``E[y^2]`` over all rows.
+    """
+
+    max: jax.Array
+    min: jax.Array
+    mean: jax.Array
+    meansq: jax.Array
+
+
+def pooled_dense(x: jax.Array, kernel: jax.Array, group_term: jax.Array | None = None,
+                 chunk_rows: int = 4096) -> PooledMoments:
+    """Max/min over the points and batch moments of ``y = x @ kernel (+ group_term)``, chunked.
+
+    ``y`` (the widest activation of both networks, e.g. 18 clouds x 512 clusters x 64 points x
+    256 channels = 604 MB in the paper's train step) is only ever used through a max-pool and
+    BatchNorm's batch statistics, so it is computed ``chunk_rows`` rows at a time in a
+    ``lax.scan`` whose body is rematerialised in the backward pass: each chunk stays in cache and
+    the full tensor is never written. Same function as the direct computation (tested).
+
+    Args:
+      x: (..., P, C_in) per-point features.
+      kernel: (C_in, C_out).
+      group_term: optional (..., C_out) added to every point of its group (the descriptor's
+        ``pooled @ W[64:]`` half of the concat layer).
+      chunk_rows: rows (points) per scan step, rounded down to whole groups (no effect on the
+        result).
+
+    Returns:
+      PooledMoments with max/min (..., C_out) and mean/meansq (C_out,).
+    """
+    lead, p, c_in = x.shape[:-2], x.shape[-2], x.shape[-1]
+    c_out = kernel.shape[-1]
+    g = math.prod(lead)
+    xg = x.reshape(g, p, c_in)
+    tg = (jnp.zeros((g, c_out), x.dtype) if group_term is None
+          else group_term.reshape(g, c_out))
+    per = max(1, min(g, chunk_rows // max(p, 1)))
+    n_chunks = -(-g // per)
+    pad = n_chunks * per - g
+    w = jnp.ones((g,), x.dtype)
+    if pad:  # padded groups are zero-weighted in the moments and cut from the pools
+        xg = jnp.pad(xg, ((0, pad), (0, 0), (0, 0)))
+        tg = jnp.pad(tg, ((0, pad), (0, 0)))
+        w = jnp.pad(w, (0, pad))
+    xs = xg.reshape(n_chunks, per, p, c_in)
+    ts = tg.reshape(n_chunks, per, c_out)
+    ws = w.reshape(n_chunks, per)
+
+    @jax.checkpoint
+    def chunk(xc, tc, wc):
+        y = (xc.reshape(per * p, c_in) @ kernel).reshape(per, p, c_out) + tc[:, None, :]
+        s1 = jnp.einsum("g,gc->c", wc, jnp.sum(y, axis=1))
+        s2 = jnp.einsum("g,gc->c", wc, jnp.sum(y * y, axis=1))
+        return jnp.max(y, axis=1), jnp.min(y, axis=1), s1, s2
+
+    def body(carry, inp):
+        mx, mn, s1, s2 = chunk(*inp)
+        return (carry[0] + s1, carry[1] + s2), (mx, mn)
+
+    zero = jnp.zeros((c_out,), x.dtype)
+    (s1, s2), (mx, mn) = jax.lax.scan(body, (zero, zero), (xs, ts, ws))
+    rows = g * p
+    mx = mx.reshape(n_chunks * per, c_out)[:g].reshape(lead + (c_out,))
+    mn = mn.reshape(n_chunks * per, c_out)[:g].reshape(lead + (c_out,))
+    return PooledMoments(mx, mn, s1 / rows, s2 / rows)
 
 
 class BatchNorm(nn.Module):
@@ -41,22 +113,29 @@ class BatchNorm(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool, relu: bool = False,
-                 pool: bool = False) -> jax.Array:
+                 pool: bool = False, pooled: PooledMoments | None = None) -> jax.Array:
         """Normalise ``x (..., C)``; optionally ReLU, then max-pool over axis -2.
 
         With ``pool``, ``max_p act(a * x_p + b) = act(a * max_p x_p + b)`` for a >= 0 (and with
         the min for a < 0), act being identity or ReLU (both non-decreasing): the result is
         exact, and the normalised per-point tensor is never formed.
+
+        ``pooled``: instead of ``x``, the max/min over axis -2 and the batch moments of a tensor
+        that was never materialised (:func:`pooled_dense`); then ``x`` is ignored (pass None) and
+        the result is the pooled one.
         """
-        c = x.shape[-1]
+        c = x.shape[-1] if pooled is None else pooled.max.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
         ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
         ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
         if train:
-            x2 = x.reshape(-1, c)
-            mean = jnp.mean(x2, axis=0)
-            var = jnp.maximum(jnp.mean(jnp.square(x2), axis=0) - jnp.square(mean), 0.0)
+            if pooled is None:
+                x2 = x.reshape(-1, c)
+                mean, meansq = jnp.mean(x2, axis=0), jnp.mean(jnp.square(x2), axis=0)
+            else:
+                mean, meansq = pooled.mean, pooled.meansq
+            var = jnp.maximum(meansq - jnp.square(mean), 0.0)
             if not self.is_initializing():
                 m = self.momentum
                 ra_mean.value = m * ra_mean.value + (1.0 - m) * jax.lax.stop_gradient(mean)
@@ -65,7 +144,9 @@ class BatchNorm(nn.Module):
             mean, var = ra_mean.value, ra_var.value
         mul = scale * jax.lax.rsqrt(var + self.epsilon)
         shift = bias - mean * mul
-        if pool:
+        if pooled is not None:
+            x = jnp.where(mul >= 0, pooled.max, pooled.min)
+        elif pool:
             x = jnp.where(mul >= 0, jnp.max(x, axis=-2), jnp.min(x, axis=-2))
         y = x * mul + shift
         return nn.relu(y) if relu else y
@@ -79,6 +160,17 @@ def _dense2d(layer: nn.Module, x: jax.Array) -> jax.Array:
     """
     lead = x.shape[:-1]
     return layer(x.reshape(-1, x.shape[-1])).reshape(lead + (-1,))
+
+
+class DenseKernel(nn.Module):
+    """The ``kernel`` of a bias-free Dense layer, for layers computed by :func:`pooled_dense`
+    (same name, shape and initialiser as ``nn.Dense(features, use_bias=False)``)."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, in_features: int) -> jax.Array:
+        return self.param("kernel", _INIT, (in_features, self.features), jnp.float32)
 
 
 class SharedMLP(nn.Module):
@@ -95,17 +187,28 @@ class SharedMLP(nn.Module):
     bn_decay: float = 0.9
     bn_epsilon: float = 1e-3
     pool: bool = False
+    chunk_rows: int = 4096
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
         """x (..., C_in) -> (..., widths[-1]); with ``pool``, the last layer's output is
-        max-pooled over axis -2: (..., P, C_in) -> (..., widths[-1])."""
+        max-pooled over axis -2: (..., P, C_in) -> (..., widths[-1]).
+
+        In training, a pooled last layer is computed chunk by chunk (:func:`pooled_dense`)."""
         n = len(self.widths)
         for i, w in enumerate(self.widths):
-            x = _dense2d(nn.Dense(w, use_bias=False, kernel_init=_INIT, name=f"dense_{i}"), x)
             last = i + 1 == n
-            x = BatchNorm(self.bn_decay, self.bn_epsilon, name=f"bn_{i}")(
-                x, train, relu=self.final_relu or not last, pool=self.pool and last)
+            bn = BatchNorm(self.bn_decay, self.bn_epsilon, name=f"bn_{i}")
+            relu = self.final_relu or not last
+            if self.pool and last:
+                kernel = DenseKernel(w, name=f"dense_{i}")(x.shape[-1])
+                if train:
+                    return bn(None, train, relu=relu,
+                              pooled=pooled_dense(x, kernel, chunk_rows=self.chunk_rows))
+                x = (x.reshape(-1, x.shape[-1]) @ kernel).reshape(x.shape[:-1] + (w,))
+                return bn(x, train, relu=relu, pool=True)
+            x = _dense2d(nn.Dense(w, use_bias=False, kernel_init=_INIT, name=f"dense_{i}"), x)
+            x = bn(x, train, relu=relu)
         return x
 
 
@@ -123,7 +226,8 @@ class Detector(nn.Module):
         """grouped: (..., M, nsample, 3). Returns attention (..., M) >= 0, orientation (..., M)."""
         cfg = self.config
         bn = dict(bn_decay=cfg.bn_decay, bn_epsilon=cfg.bn_epsilon)
-        h = SharedMLP(cfg.detector_mlp, pool=True, name="point_mlp", **bn)(grouped, train)
+        h = SharedMLP(cfg.detector_mlp, pool=True, chunk_rows=cfg.pool_chunk_rows,
+                      name="point_mlp", **bn)(grouped, train)
         h = SharedMLP(cfg.detector_head, name="head_mlp", **bn)(h, train)
         att = nn.softplus(nn.Dense(1, kernel_init=_INIT, name="attention")(h))[..., 0]
         v = nn.Dense(2, kernel_init=_INIT, name="orientation")(h)
@@ -151,10 +255,16 @@ class Descriptor(nn.Module):
         c = h.shape[-1]
         mid = cfg.descriptor_mid if cfg.descriptor_dim <= 64 else max(cfg.descriptor_mid, 256)
         kernel = self.param("mid_kernel", _INIT, (2 * c, mid), jnp.float32)
-        lead = h.shape[:-1]
-        h = (h.reshape(-1, c) @ kernel[:c]).reshape(lead + (mid,)) + pooled @ kernel[c:]
-        # == concat([h, broadcast(pooled)]) @ kernel
-        h = BatchNorm(cfg.bn_decay, cfg.bn_epsilon, name="mid_bn")(h, train, pool=True)
+        # concat([h, broadcast(pooled)]) @ kernel == h @ kernel[:c] + pooled @ kernel[c:]
+        group_term = pooled @ kernel[c:]                        # (..., 1, mid)
+        mid_bn = BatchNorm(cfg.bn_decay, cfg.bn_epsilon, name="mid_bn")
+        if train:
+            h = mid_bn(None, train, pooled=pooled_dense(h, kernel[:c], group_term[..., 0, :],
+                                                        cfg.pool_chunk_rows))
+        else:
+            lead = h.shape[:-1]
+            h = (h.reshape(-1, c) @ kernel[:c]).reshape(lead + (mid,)) + group_term
+            h = mid_bn(h, train, pool=True)
         f = SharedMLP((cfg.descriptor_dim,), final_relu=False, name="out_mlp", **bn)(h, train)
         return f * jax.lax.rsqrt(jnp.maximum(jnp.sum(f * f, axis=-1, keepdims=True), 1e-12))
 

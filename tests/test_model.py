@@ -6,7 +6,7 @@ import pytest
 
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.grouping import ball_query, group_points, rotate_z
-from featnet_jax.model import BatchNorm, FeatNet
+from featnet_jax.model import BatchNorm, FeatNet, pooled_dense
 
 CFG = FeatNetConfig(nsample=32)
 
@@ -50,6 +50,51 @@ def test_batchnorm_matches_numpy():
     y_eval = bn.apply({"params": v["params"], "batch_stats": upd["batch_stats"]}, x, False)
     ref = (x - 0.1 * m) / np.sqrt(0.9 + 0.1 * var + 1e-3)
     np.testing.assert_allclose(y_eval, ref, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("chunk_rows", [64, 100, 4096])   # whole groups, padding, one chunk
+def test_pooled_dense_matches_direct_computation(chunk_rows):
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(size=(3, 7, 16, 5)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(5, 6)), jnp.float32)
+    t = jnp.asarray(rng.normal(size=(3, 7, 6)), jnp.float32)
+
+    def direct(x, w, t):
+        y = np.asarray(x) @ np.asarray(w) + np.asarray(t)[..., None, :]
+        return y.max(-2), y.min(-2), y.reshape(-1, 6).mean(0), (y ** 2).reshape(-1, 6).mean(0)
+
+    got = pooled_dense(x, w, t, chunk_rows=chunk_rows)
+    for g, r in zip(got, direct(x, w, t)):
+        np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-5)
+
+    # gradients of a scalar function of all four outputs, against the same in plain jnp
+    def scalar(outs):
+        mx, mn, m1, m2 = outs
+        return jnp.sum(jnp.sin(mx)) + jnp.sum(mn ** 2) + jnp.sum(m1 * 3.0) + jnp.sum(jnp.sqrt(m2))
+
+    def ref(x, w, t):
+        y = x @ w + t[..., None, :]
+        return (jnp.max(y, -2), jnp.min(y, -2), jnp.mean(y.reshape(-1, 6), 0),
+                jnp.mean(jnp.square(y).reshape(-1, 6), 0))
+
+    g_chunk = jax.jit(jax.grad(lambda *a: scalar(pooled_dense(*a, chunk_rows=chunk_rows)),
+                               argnums=(0, 1, 2)))(x, w, t)
+    g_ref = jax.grad(lambda *a: scalar(ref(*a)), argnums=(0, 1, 2))(x, w, t)
+    for g, r in zip(g_chunk, g_ref):
+        np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-5)
+
+
+def test_train_mode_chunking_does_not_change_the_step():
+    """The chunked widest layers give the same outputs and batch statistics for any chunk."""
+    x = jax.random.normal(jax.random.PRNGKey(4), (2, 6, CFG.nsample, 3))
+    outs = []
+    for rows in (CFG.nsample, 3 * CFG.nsample, 10 ** 6):
+        net = FeatNet(CFG.replace(pool_chunk_rows=rows))
+        v = net.init(jax.random.PRNGKey(1), x, False)
+        outs.append(net.apply(v, x, True, mutable=["batch_stats"]))
+    for o in outs[1:]:
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5),
+                     o, outs[0])
 
 
 def _cloud(seed, n=400):
