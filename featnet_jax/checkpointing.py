@@ -93,8 +93,9 @@ class PhaseCheckpointer:
         if fpr95 is not None and np.isfinite(fpr95):
             meta[METRIC] = float(fpr95)
             metrics = {METRIC: float(fpr95)}
+        # the key as a host NumPy array: a process-local jax.Array cannot be saved multi-host
         state = {"train_state": serialization.to_state_dict(train_state),
-                 "rng": jax.random.key_data(rng)}
+                 "rng": np.asarray(jax.random.key_data(rng))}
         self.manager.save(int(step), args=ocp.args.Composite(
             state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
             metrics=metrics, force=True)
@@ -106,7 +107,7 @@ class PhaseCheckpointer:
           (train_state, rng key, meta).
         """
         target = {"train_state": serialization.to_state_dict(train_state),
-                  "rng": jax.random.key_data(jax.random.key(0))}
+                  "rng": np.asarray(jax.random.key_data(jax.random.key(0)))}
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, target)
         try:
             out = self.manager.restore(step, args=ocp.args.Composite(
@@ -121,9 +122,18 @@ class PhaseCheckpointer:
         return state, rng, dict(out["meta"])
 
     def restore_raw(self, step: int) -> tuple[dict[str, Any], dict[str, Any]]:
-        """``(state dict of NumPy arrays, meta)`` of ``step`` without a target structure."""
+        """``(state dict of arrays, meta)`` of ``step`` without a target structure.
+
+        The arrays are placed on this process's first device whatever devices wrote them, so a
+        checkpoint of a multi-device or multi-host run restores on a single CPU.
+        """
+        md = ocp.StandardCheckpointer().metadata(self.directory / str(step) / "state")
+        tree = getattr(md, "item_metadata", md)
+        dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        abstract = jax.tree_util.tree_map(
+            lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=dev), tree)
         out = self.manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
+            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
         return out["state"], dict(out["meta"])
 
     def wait(self) -> None:

@@ -72,6 +72,12 @@ def shard_batch(batch: dict[str, Any], mesh: Mesh) -> dict[str, jax.Array]:
 
 
 def replicate(tree: Any, mesh: Mesh) -> Any:
-    """Put every leaf of ``tree`` on all devices of ``mesh`` (a full copy each)."""
+    """Put every leaf of ``tree`` on all devices of ``mesh`` (a full copy each).
+
+    Several processes: every process holds the same values (same seed, or the same checkpoint),
+    and each places them on its own devices from host memory (no cross-host transfer).
+    """
     sharding = replicated_sharding(mesh)
+    if jax.process_count() > 1:
+        return jax.tree_util.tree_map(lambda x: jax.device_put(np.asarray(x), sharding), tree)
     return jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), tree)

@@ -1,0 +1,90 @@
+"""Multi-host training: two local processes (``--coordinator_address/--num_processes/--process_id``,
+one CPU device each, CPU collectives over gloo) give the same run as one process with two devices,
+also when stopped and resumed: same losses and validation in ``metrics.jsonl``, same final
+parameters in the shared checkpoints."""
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from featnet_jax.checkpointing import restore_variables
+
+sys.path.insert(0, str(Path(__file__).parent))
+import _layouts  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+STEPS = ["--set=pretrain_steps=2", "--set=full_steps=4", "--set=checkpoint_every_steps=2",
+         "--set=eval_every_steps=2"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _cmd(data_dir, workdir, *extra):
+    return [sys.executable, "-m", "experiments.train", "--dataset=tiny", f"--data_dir={data_dir}",
+            f"--workdir={workdir}", "--noprogress", *STEPS, *extra]
+
+
+def _env(devices: int):
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+               JAX_PLATFORMS="cpu")
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    return env
+
+
+def _losses(workdir):
+    rows = [json.loads(x) for x in (Path(workdir) / "metrics.jsonl").read_text().splitlines()]
+    return [(r["global_step"], r["loss"], r.get("fpr95")) for r in rows]
+
+
+@pytest.mark.slow
+def test_two_processes_equal_one_process_with_two_devices(tmp_path):
+    data = tmp_path / "data"
+    _layouts.write_train_layout(data, num_places=6, clouds_per_place=2, points_per_place=300)
+    _layouts.write_clusters_layout(data, num_pairs=8, points=60)
+
+    single = subprocess.run(_cmd(data, tmp_path / "one"), env=_env(2), cwd=ROOT,
+                            capture_output=True, text=True, timeout=600)
+    assert single.returncode == 0, single.stderr[-3000:]
+
+    def two_processes(*extra):
+        port = _free_port()
+        procs = [subprocess.Popen(
+            _cmd(data, tmp_path / "two", f"--coordinator_address=localhost:{port}",
+                 "--num_processes=2", f"--process_id={i}", *extra),
+            env=_env(1), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            for i in range(2)]
+        outs = []
+        for p in procs:
+            try:
+                outs.append(p.communicate(timeout=600)[0])
+            except subprocess.TimeoutExpired:
+                for q in procs:
+                    q.kill()
+                pytest.fail("multi-process training did not finish in 600 s")
+        for p, out in zip(procs, outs):
+            assert p.returncode == 0, out[-3000:]
+        return outs
+
+    outs = two_processes("--stop_at_step=4")      # pretrain 2 + full 2, then "killed"
+    assert "devices: 2 x cpu" in outs[0]          # each process sees the global mesh
+    outs = two_processes()                        # restarted: resumes full at step 2
+    assert "resuming from step 2" in outs[0]
+
+    one, two = _losses(tmp_path / "one"), _losses(tmp_path / "two")
+    assert [r[0] for r in two] == [r[0] for r in one] == [1, 2, 3, 4, 5, 6]
+    np.testing.assert_allclose([r[1] for r in two], [r[1] for r in one], rtol=1e-5)
+    assert [r[2] for r in two] == [r[2] for r in one]
+    v1, _ = restore_variables(tmp_path / "one", which="latest")
+    v2, _ = restore_variables(tmp_path / "two", which="latest")
+    for a, b in zip(jax.tree_util.tree_leaves(v1), jax.tree_util.tree_leaves(v2)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6)
