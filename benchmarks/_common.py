@@ -44,6 +44,16 @@ def matmul_peak_gflops(n: int = 2048, runs: int = 5) -> float:
     return 2.0 * n ** 3 / t["min_s"] / 1e9
 
 
+def gemm_gflops(m: int, k: int, n: int, runs: int = 3) -> float:
+    """Measured float32 throughput (GFLOP/s) of one (m, k) @ (k, n) product: the rate this
+    machine reaches on a layer's tall, thin shape, usually far below the square ``n^3`` peak."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (m, k), jnp.float32)
+    b = jax.random.normal(jax.random.PRNGKey(1), (k, n), jnp.float32)
+    f = jax.jit(lambda x, y: x @ y)
+    t = time_fn(lambda: f(a, b), runs=runs)
+    return 2.0 * m * k * n / t["min_s"] / 1e9
+
+
 def machine_load() -> dict[str, float]:
     """1-minute load average and CPU count (other processes distort timings)."""
     try:

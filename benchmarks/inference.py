@@ -106,6 +106,10 @@ def main(argv=None) -> None:
     pts = jnp.asarray(points)
     load_before = _common.machine_load()["load1"]
     peak = _common.matmul_peak_gflops()
+    # the detector's widest layer on one tile of centres (128 centres x nsample points)
+    tile_rows = 128 * config.nsample
+    layer_rate = _common.gemm_gflops(tile_rows, config.detector_mlp[-2], config.detector_mlp[-1],
+                                     runs=20)
     t = _common.time_fn(lambda: detect_and_describe(variables, pts, config=config),
                         runs=args.runs)
     feats = detect_and_describe(variables, pts, config=config)
@@ -124,6 +128,9 @@ def main(argv=None) -> None:
     print(f"  matrix products          {flops / 1e9:8.1f} GFLOP -> {gflops:.1f} GFLOP/s "
           f"(float32 matmul peak measured now: {peak:.1f} GFLOP/s, "
           f"floor {flops / 1e9 / peak:.3f} s)")
+    print(f"  widest layer on a tile   {layer_rate:8.1f} GFLOP/s as one ({tile_rows} x "
+          f"{config.detector_mlp[-2]}) @ ({config.detector_mlp[-2]} x "
+          f"{config.detector_mlp[-1]}) product -> {flops / 1e9 / layer_rate:.3f} s at that rate")
     if o3d_s is not None:
         print(f"  Open3D normals + ISS + FPFH (r = 2 m)  {o3d_s:8.3f} s   "
               f"ratio ours / Open3D = {t['median_s'] / o3d_s:.2f}")
@@ -135,6 +142,8 @@ def main(argv=None) -> None:
         "open3d_s": None if o3d_s is None else round(o3d_s, 4),
         "ratio": None if o3d_s is None else round(t["median_s"] / o3d_s, 3),
         "gflops": round(gflops, 1), "matmul_peak_gflops": round(peak, 1),
+        "layer_gemm_gflops": round(layer_rate, 1),
+        "floor_at_layer_rate_s": round(flops / 1e9 / layer_rate, 3),
         "gflop": round(flops / 1e9, 2), "num_points": len(points),
         "num_valid": int(feats.num_valid), "load1_before": load_before,
         "load1_after": load_after, "weights": wsrc})

@@ -19,7 +19,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
-from _common import machine_load, matmul_peak_gflops, print_json, time_fn  # noqa: E402
+from _common import gemm_gflops, machine_load, matmul_peak_gflops, print_json, time_fn  # noqa: E402
 from featnet_jax.config import FeatNetConfig  # noqa: E402
 from featnet_jax.training import create_train_state, make_train_step  # noqa: E402
 
@@ -75,6 +75,9 @@ def main() -> None:
     cfg = FeatNetConfig()
     load_before = machine_load()
     peak = matmul_peak_gflops()
+    # the step's widest layer as one product: detector 128 -> 256 on every point of 3B clouds
+    rows = 3 * args.batch * cfg.num_clusters * cfg.nsample
+    layer_rate = gemm_gflops(rows, cfg.detector_mlp[-2], cfg.detector_mlp[-1])
     state = create_train_state(jax.random.PRNGKey(0), cfg, optax.adam(1e-5))
     batch = synthetic_batch(np.random.default_rng(0), args.batch, args.points)
     step = make_train_step(cfg, args.mode, args.loss)
@@ -110,6 +113,7 @@ def main() -> None:
         "cpu_s_per_step": cpu_per_step,
         "gflops": gflop, "xla_cost_gflops": xla_gflop,
         "gflops_per_s": gflop / t["median_s"], "matmul_peak_gflops": peak,
+        "layer_gemm_gflops": layer_rate, "floor_at_layer_rate_s": gflop / layer_rate,
         "load1_before": load_before["load1"], "load1_after": load_after["load1"],
         "cpus": load_before["cpus"], "target_s": 1.2,
     }
@@ -123,6 +127,9 @@ def main() -> None:
           f"{xla_gflop:.1f} GFLOP")
     print(f"  achieved         {gflop / t['median_s']:8.1f} GFLOP/s  vs float32 matmul peak "
           f"{peak:.1f} GFLOP/s")
+    print(f"  widest layer     {layer_rate:8.1f} GFLOP/s as one ({rows} x "
+          f"{cfg.detector_mlp[-2]}) @ ({cfg.detector_mlp[-2]} x {cfg.detector_mlp[-1]}) product "
+          f"-> {gflop / layer_rate:.2f} s for the step's FLOPs at that rate")
     print(f"  load average     {load_before['load1']:.2f} -> {load_after['load1']:.2f} on "
           f"{load_before['cpus']} CPUs (other processes distort timings)")
     print_json(figures)
