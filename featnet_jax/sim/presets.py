@@ -39,8 +39,8 @@ PRESETS = {
     "default": Preset(n_worlds=5, route_length=450.0, train_traversals=10, test_traversals=2, test_spacing=10.0,
                       cluster_pairs=5000, test_clouds=20, kitti_sequences=2, kitti_frames=100),
     # Oxford size: 50 x 10 x 40 = 20,000 training clouds, 30,000 cluster pairs, 2,000 test clouds.
-    # Time: ~10x default, whose drives dominate and scale linearly (default, sim v2: 4 min 16 s
-    # wall on the idle 2-core machine, BUILD_NOTES.md section 2), i.e. about 45 min, ~21 GB.
+    # Time on the idle 2-core machine (BUILD_NOTES.md section 2): default 4 min 16 s; oxford
+    # measured at 3.2 s a drive for its first 76 of 604 drives, i.e. about 35 min and ~25 GB.
     "oxford": Preset(n_worlds=50, route_length=450.0, train_traversals=10, test_traversals=2, test_spacing=10.0,
                      cluster_pairs=30000, test_clouds=20, kitti_sequences=4, kitti_frames=200),
 }
