@@ -46,8 +46,40 @@ def _losses(workdir):
     return [(r["global_step"], r["loss"], r.get("fpr95")) for r in rows]
 
 
+_PROBE = """
+import sys, jax, numpy as np, jax.numpy as jnp
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+jax.distributed.initialize(coordinator_address=sys.argv[1], num_processes=2,
+                           process_id=int(sys.argv[2]))
+mesh = Mesh(np.asarray(jax.devices()), ("data",))
+x = jax.make_array_from_process_local_data(NamedSharding(mesh, P("data")),
+                                           np.ones((1,), np.float32))
+assert float(jax.jit(jnp.sum, out_shardings=NamedSharding(mesh, P()))(x)) == 2.0
+"""
+
+
+def _collectives_available() -> str | None:
+    """None when two local JAX processes can run a collective here, else why not."""
+    addr = f"localhost:{_free_port()}"
+    procs = [subprocess.Popen([sys.executable, "-c", _PROBE, addr, str(i)], env=_env(1),
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for i in range(2)]
+    try:
+        outs = [p.communicate(timeout=120)[0] for p in procs]
+    except subprocess.TimeoutExpired:
+        for p in procs:
+            p.kill()
+        return "two local JAX processes did not connect within 120 s"
+    if any(p.returncode for p in procs):
+        return "multi-process CPU collectives are unavailable here: " + outs[0].strip()[-300:]
+    return None
+
+
 @pytest.mark.slow
 def test_two_processes_equal_one_process_with_two_devices(tmp_path):
+    why = _collectives_available()
+    if why:
+        pytest.skip(why)
     data = tmp_path / "data"
     _layouts.write_train_layout(data, num_places=6, clouds_per_place=2, points_per_place=300)
     _layouts.write_clusters_layout(data, num_pairs=8, points=60)
