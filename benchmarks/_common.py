@@ -37,11 +37,7 @@ def time_fn(fn: Callable[[], Any], runs: int = 5, warmup: int = 1) -> dict[str, 
 
 def matmul_peak_gflops(n: int = 2048, runs: int = 5) -> float:
     """Measured float32 matmul throughput (GFLOP/s) of an n x n x n product on this machine."""
-    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
-    b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.float32)
-    f = jax.jit(lambda x, y: x @ y)
-    t = time_fn(lambda: f(a, b), runs=runs)
-    return 2.0 * n ** 3 / t["min_s"] / 1e9
+    return gemm_gflops(n, n, n, runs=runs)
 
 
 def gemm_gflops(m: int, k: int, n: int, runs: int = 3) -> float:

@@ -127,7 +127,8 @@ class PhaseCheckpointer:
         The arrays are placed on this process's first device whatever devices wrote them, so a
         checkpoint of a multi-device or multi-host run restores on a single CPU.
         """
-        md = ocp.StandardCheckpointer().metadata(self.directory / str(step) / "state")
+        with ocp.StandardCheckpointer() as reader:
+            md = reader.metadata(self.directory / str(step) / "state")
         tree = getattr(md, "item_metadata", md)
         dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         abstract = jax.tree_util.tree_map(

@@ -162,6 +162,11 @@ def _dense2d(layer: nn.Module, x: jax.Array) -> jax.Array:
     return layer(x.reshape(-1, x.shape[-1])).reshape(lead + (-1,))
 
 
+def _matmul2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """``x (..., C_in) @ kernel (C_in, C_out)`` on the (rows, channels) view (see ``_dense2d``)."""
+    return (x.reshape(-1, x.shape[-1]) @ kernel).reshape(x.shape[:-1] + (kernel.shape[-1],))
+
+
 class DenseKernel(nn.Module):
     """The ``kernel`` of a bias-free Dense layer, for layers computed by :func:`pooled_dense`
     (same name, shape and initialiser as ``nn.Dense(features, use_bias=False)``)."""
@@ -205,8 +210,7 @@ class SharedMLP(nn.Module):
                 if train:
                     return bn(None, train, relu=relu,
                               pooled=pooled_dense(x, kernel, chunk_rows=self.chunk_rows))
-                x = (x.reshape(-1, x.shape[-1]) @ kernel).reshape(x.shape[:-1] + (w,))
-                return bn(x, train, relu=relu, pool=True)
+                return bn(_matmul2d(x, kernel), train, relu=relu, pool=True)
             x = _dense2d(nn.Dense(w, use_bias=False, kernel_init=_INIT, name=f"dense_{i}"), x)
             x = bn(x, train, relu=relu)
         return x
@@ -262,9 +266,7 @@ class Descriptor(nn.Module):
             h = mid_bn(None, train, pooled=pooled_dense(h, kernel[:c], group_term[..., 0, :],
                                                         cfg.pool_chunk_rows))
         else:
-            lead = h.shape[:-1]
-            h = (h.reshape(-1, c) @ kernel[:c]).reshape(lead + (mid,)) + group_term
-            h = mid_bn(h, train, pool=True)
+            h = mid_bn(_matmul2d(h, kernel[:c]) + group_term, train, pool=True)
         f = SharedMLP((cfg.descriptor_dim,), final_relu=False, name="out_mlp", **bn)(h, train)
         return f * jax.lax.rsqrt(jnp.maximum(jnp.sum(f * f, axis=-1, keepdims=True), 1e-12))
 

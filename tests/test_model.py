@@ -77,6 +77,12 @@ def test_pooled_dense_matches_direct_computation(chunk_rows):
         return (jnp.max(y, -2), jnp.min(y, -2), jnp.mean(y.reshape(-1, 6), 0),
                 jnp.mean(jnp.square(y).reshape(-1, 6), 0))
 
+    # under vmap: one set of moments per mapped slice, as the direct computation of each
+    batched = jax.vmap(lambda a, b: pooled_dense(a, w, b, chunk_rows=chunk_rows))(x, t)
+    for i in range(x.shape[0]):
+        for g, r in zip(batched, direct(x[i], w, t[i])):
+            np.testing.assert_allclose(g[i], r, rtol=1e-5, atol=1e-5)
+
     g_chunk = jax.jit(jax.grad(lambda *a: scalar(pooled_dense(*a, chunk_rows=chunk_rows)),
                                argnums=(0, 1, 2)))(x, w, t)
     g_ref = jax.grad(lambda *a: scalar(ref(*a)), argnums=(0, 1, 2))(x, w, t)

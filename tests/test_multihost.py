@@ -17,8 +17,8 @@ from featnet_jax.checkpointing import restore_variables
 
 sys.path.insert(0, str(Path(__file__).parent))
 import _layouts  # noqa: E402
+from _cli import REPO  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 STEPS = ["--set=pretrain_steps=2", "--set=full_steps=4", "--set=checkpoint_every_steps=2",
          "--set=eval_every_steps=2"]
 
@@ -35,10 +35,8 @@ def _cmd(data_dir, workdir, *extra):
 
 
 def _env(devices: int):
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
-               JAX_PLATFORMS="cpu")
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
-    return env
+    return dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+                JAX_PLATFORMS="cpu")
 
 
 def _losses(workdir):
@@ -84,7 +82,7 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path):
     _layouts.write_train_layout(data, num_places=6, clouds_per_place=2, points_per_place=300)
     _layouts.write_clusters_layout(data, num_pairs=8, points=60)
 
-    single = subprocess.run(_cmd(data, tmp_path / "one"), env=_env(2), cwd=ROOT,
+    single = subprocess.run(_cmd(data, tmp_path / "one"), env=_env(2), cwd=REPO,
                             capture_output=True, text=True, timeout=600)
     assert single.returncode == 0, single.stderr[-3000:]
 
@@ -93,7 +91,7 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path):
         procs = [subprocess.Popen(
             _cmd(data, tmp_path / "two", f"--coordinator_address=localhost:{port}",
                  "--num_processes=2", f"--process_id={i}", *extra),
-            env=_env(1), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            env=_env(1), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
             for i in range(2)]
         outs = []
         for p in procs:
