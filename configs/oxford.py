@@ -63,6 +63,7 @@ def get_base_config() -> ml_collections.ConfigDict:
     c.optimizer.final_lr_fraction = 0.05  # cosine: final lr = lr * this
     c.optimizer.weight_decay = 0.0        # adamw only
     c.optimizer.grad_clip_norm = 0.0      # 0: no clipping
+    c.optimizer.trainable = "all"         # all | detector | descriptor (the other is frozen)
 
     # Checkpoints, validation, logging (steps are counted within a phase).
     c.checkpoint_every_steps = 500

@@ -46,6 +46,14 @@ class FeatNetConfig:
       pose_neg_radius: clusters whose centres are farther apart than this (metres) are negatives
         (2 r: their balls do not overlap).
       pose_min_points: a corresponding cluster of the positive with fewer points is not used.
+      detector_loss: what trains the detector's attention in phase 2: "weak" (the paper: only
+        through the attention weights of the alignment loss) or "match" (pose supervision,
+        synthetic data only: ``loss.matchability_loss``, attention read as the probability that
+        the cluster's nearest descriptor is correct; the alignment loss then weights by the
+        attention without training it).
+      match_radius: metres within which a nearest descriptor counts as correct for "match" (the
+        paper's precision criterion, 1 m).
+      match_weight: weight of the matchability term.
     """
 
     radius: float = 2.0
@@ -74,6 +82,9 @@ class FeatNetConfig:
     pose_neg_margin: float = 1.4
     pose_neg_radius: float = 4.0
     pose_min_points: int = 8
+    detector_loss: str = "weak"
+    match_radius: float = 1.0
+    match_weight: float = 1.0
 
     def replace(self, **kwargs: Any) -> "FeatNetConfig":
         return dataclasses.replace(self, **kwargs)

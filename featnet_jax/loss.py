@@ -115,3 +115,43 @@ def pose_contrastive_loss(f_anchor: jax.Array, f_pos: jax.Array, centres: jax.Ar
            "neg_dist": jnp.sum(vf * jnp.where(has_row, neg_row, 0.0)) / n_valid,
            "valid": jnp.mean(vf)}
     return loss, aux
+
+
+def matchability_loss(attention: jax.Array, f_query: jax.Array, f_cand: jax.Array,
+                      centres: jax.Array, valid: jax.Array, radius: float = 1.0):
+    """Binary cross-entropy that teaches the detector where descriptor matching succeeds.
+
+    Pose supervision for the detector (synthetic data only; not in the paper, whose detector
+    learns only through the attention weights of the alignment loss). Cluster k of the query
+    cloud and cluster k of the candidate cloud are centred at the same world point. Cluster k is
+    *correctly matched* when its nearest candidate descriptor (over valid candidates) belongs to
+    a cluster whose centre lies within ``radius`` of its own: the paper's precision criterion
+    (Fig. 4, 1 m). The attention ``a = softplus(z)`` is read as the probability of a correct
+    match, ``p = 1 - exp(-a) = sigmoid(z)``, so the loss is ``-y log p - (1 - y) log(1 - p)``,
+    averaged over valid clusters. Descriptors are not trained by this term (stop-gradient).
+
+    Args:
+      attention: (B, K) detector attention of the query clusters, >= 0.
+      f_query, f_cand: (B, K, d) descriptors of the query and candidate clusters.
+      centres: (B, K, 3) the shared cluster centres in one frame, metres.
+      valid: (B, K) bool, clusters with a usable correspondence (query and candidate).
+      radius: metres.
+
+    Returns:
+      (loss scalar, aux) with aux = {'correct': share of valid clusters correctly matched,
+      'prob': mean predicted probability over them}. Zero when nothing is valid.
+    """
+    fq = jax.lax.stop_gradient(f_query)
+    fc = jax.lax.stop_gradient(f_cand)
+    d2 = jnp.where(valid[:, None, :], _sq_dists(fq, fc), _BIG)   # (B, K, K)
+    nn = jnp.argmin(d2, axis=-1)                                 # (B, K)
+    c_nn = jnp.take_along_axis(centres, nn[..., None], axis=1)  # (B, K, 3)
+    y = (jnp.sum(jnp.square(c_nn - centres), axis=-1) < radius ** 2).astype(jnp.float32)
+    a = jnp.maximum(attention, 1e-6)
+    log_p = jnp.log(-jnp.expm1(-a))                              # log(1 - exp(-a))
+    bce = -y * log_p + (1.0 - y) * a                             # -log(1 - p) = a
+    vf = valid.astype(jnp.float32)
+    n_valid = jnp.maximum(jnp.sum(vf), 1.0)
+    aux = {"correct": jnp.sum(vf * y) / n_valid,
+           "prob": jnp.sum(vf * -jnp.expm1(-a)) / n_valid}
+    return jnp.sum(vf * bce) / n_valid, aux

@@ -106,9 +106,13 @@ def make_schedule(opt: ml_collections.ConfigDict, num_steps: int) -> optax.Sched
         [optax.linear_schedule(lr / warmup, lr, warmup), main], [warmup])
 
 
+TRAINABLE = ("all", "detector", "descriptor")
+
+
 def make_optimizer(opt: ml_collections.ConfigDict, num_steps: int
                    ) -> tuple[optax.GradientTransformation, optax.Schedule]:
-    """``(tx, schedule)``: Adam (paper), AdamW or SGD, optional global-norm clipping."""
+    """``(tx, schedule)``: Adam (paper), AdamW or SGD, optional global-norm clipping;
+    ``opt.trainable`` ("all", "detector" or "descriptor") freezes the other network."""
     schedule = make_schedule(opt, num_steps)
     name = opt.get("name", "adam")
     if name == "adam":
@@ -121,6 +125,16 @@ def make_optimizer(opt: ml_collections.ConfigDict, num_steps: int
         raise UserError(f"unknown optimizer.name {name!r}; choose adam, adamw or sgd")
     if float(opt.get("grad_clip_norm", 0.0)) > 0:
         tx = optax.chain(optax.clip_by_global_norm(float(opt.grad_clip_norm)), tx)
+    trainable = opt.get("trainable", "all")
+    if trainable not in TRAINABLE:
+        raise UserError(f"unknown optimizer.trainable {trainable!r}; choose one of {TRAINABLE}")
+    if trainable != "all":
+        # the other network is frozen: its updates are zero (its BatchNorm statistics still run)
+        tx = optax.multi_transform(
+            {"train": tx, "freeze": optax.set_to_zero()},
+            lambda params: {name: jax.tree_util.tree_map(
+                lambda _, n=name: "train" if n == trainable else "freeze", sub)
+                for name, sub in params.items()})
     return tx, schedule
 
 

@@ -8,7 +8,9 @@ running statistics, all in one ``jax.jit``. Batch format: docs/ARCHITECTURE.md "
 Modes: ``"pretrain"`` (phase 1: no detector, no rotation, uniform attention) and ``"full"``.
 Losses: ``"weak"`` (the paper's alignment triplet loss), ``"pose"`` (pose-supervised contrastive
 loss on corresponding clusters, synthetic data only), ``"weak+pose"`` (sum, the pose term weighted
-by ``config.pose_weight``). With a pose loss, the positive's clusters of a triplet with
+by ``config.pose_weight``). ``config.detector_loss="match"`` (with a pose loss, full mode) adds
+``loss.matchability_loss`` in both directions of each anchor/positive pair, weighted by
+``config.match_weight``, and stops the alignment loss's gradient into the attention. With a pose loss, the positive's clusters of a triplet with
 ``has_pose`` are centred at the anchor's FPS centres mapped into the positive frame, so that
 cluster k of both corresponds; a cluster whose ball in the positive holds fewer than
 ``config.pose_min_points`` points is not used by the pose term, and an empty one is not matched
@@ -27,13 +29,14 @@ from flax.training import train_state
 
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.grouping import ball_query, group_points, rotate_z
-from featnet_jax.loss import alignment_triplet_loss, pose_contrastive_loss
+from featnet_jax.loss import alignment_triplet_loss, matchability_loss, pose_contrastive_loss
 from featnet_jax.model import FeatNet
 from featnet_jax.orientation import cluster_angles
 from featnet_jax.sampling import farthest_point_sample
 
 MODES = ("pretrain", "full")
 LOSSES = ("weak", "pose", "weak+pose")
+DETECTOR_LOSSES = ("weak", "match")
 
 
 class TrainState(train_state.TrainState):
@@ -102,6 +105,13 @@ def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *
         raise ValueError(f"train_step: loss must be one of {LOSSES}, got {loss!r}")
     use_weak = loss in ("weak", "weak+pose")
     use_pose = loss in ("pose", "weak+pose")
+    if config.detector_loss not in DETECTOR_LOSSES:
+        raise ValueError(f"train_step: detector_loss must be one of {DETECTOR_LOSSES}, "
+                         f"got {config.detector_loss!r}")
+    use_match = mode == "full" and config.detector_loss == "match"
+    if use_match and not use_pose:
+        raise ValueError("train_step: detector_loss='match' needs a pose loss "
+                         "('pose' or 'weak+pose'): it is supervised by the poses")
     anc = jnp.asarray(batch["anchor"], jnp.float32)
     pos = jnp.asarray(batch["positive"], jnp.float32)
     neg = jnp.asarray(batch["negative"], jnp.float32)
@@ -138,6 +148,8 @@ def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *
         total = jnp.float32(0.0)
         metrics = {}
         attention = att[:b] if att is not None else None
+        if use_match:   # the detector learns from the matchability term only
+            attention = jax.lax.stop_gradient(attention)
         if use_weak:
             lw, aux = alignment_triplet_loss(fa, fp, fn, attention, config.margin,
                                              positive_mask=pos_match_mask)
@@ -148,6 +160,16 @@ def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *
                                             config.pose_neg_margin, config.pose_neg_radius)
             total = total + config.pose_weight * lp
             metrics.update(pose_loss=lp, **{f"pose_{n}": v for n, v in aux.items()})
+        if use_match:
+            # both directions; the positive's cluster j sits at the anchor's centre j
+            lm_a, aux_a = matchability_loss(att[:b], fa, fp, centres[:b], valid,
+                                            config.match_radius)
+            lm_p, aux_p = matchability_loss(att[b:2 * b], fp, fa, centres[:b], valid,
+                                            config.match_radius)
+            lm = 0.5 * (lm_a + lm_p)
+            total = total + config.match_weight * lm
+            metrics.update(match_loss=lm, match_correct=0.5 * (aux_a["correct"] + aux_p["correct"]),
+                           match_prob=0.5 * (aux_a["prob"] + aux_p["prob"]))
         if att is not None:
             metrics.update(attention_mean=jnp.mean(att), attention_std=jnp.std(att),
                            attention_max=jnp.max(att))

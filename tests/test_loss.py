@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from featnet_jax.loss import alignment_triplet_loss, pose_contrastive_loss
+from featnet_jax.loss import alignment_triplet_loss, matchability_loss, pose_contrastive_loss
 
 
 def _unit(x):
@@ -118,3 +118,59 @@ def test_pose_loss_zero_when_aligned_and_negatives_far():
     assert float(loss2) > 0.0
     none_valid, aux = pose_contrastive_loss(fa, fa[:, ::-1], c, ~valid)
     assert float(none_valid) == 0.0 and float(aux["valid"]) == 0.0
+
+
+def matchability_reference(att, fq, fc, c, valid, radius):
+    total, nv = 0.0, max(valid.sum(), 1)
+    for b in range(len(fq)):
+        d = ((fq[b][:, None] - fc[b][None]) ** 2).sum(-1)
+        d[:, ~valid[b]] = np.inf
+        for k in range(len(fq[b])):
+            if not valid[b, k]:
+                continue
+            j = int(np.argmin(d[k]))
+            y = float(np.linalg.norm(c[b, j] - c[b, k]) < radius)
+            p = 1.0 - np.exp(-max(float(att[b, k]), 1e-6))
+            total += -y * np.log(p) - (1 - y) * np.log(1 - p)
+    return total / nv
+
+
+def test_matchability_loss_matches_reference_jit_vmap_grad():
+    rng = np.random.default_rng(3)
+    fq = _desc(20)
+    fc = _unit(fq + rng.normal(0, 0.6, fq.shape).astype(np.float32))  # some wrong matches
+    c = rng.uniform(-3, 3, (3, 10, 3)).astype(np.float32)              # some neighbours < 1 m
+    valid = rng.uniform(size=(3, 10)) > 0.2
+    att = rng.uniform(0.01, 3.0, (3, 10)).astype(np.float32)
+    ref = matchability_reference(att, fq, fc, c, valid, 1.0)
+    loss, aux = jax.jit(matchability_loss)(att, fq, fc, c, valid, 1.0)
+    np.testing.assert_allclose(loss, ref, rtol=1e-5)
+    assert 0 < float(aux["correct"]) < 1
+    # vmap over an extra leading axis equals the per-slice losses
+    stack = lambda x: np.stack([x, x[::-1]])  # noqa: E731
+    lv, _ = jax.vmap(matchability_loss, in_axes=(0, 0, 0, 0, 0, None))(
+        stack(att), stack(fq), stack(fc), stack(c), stack(valid), 1.0)
+    np.testing.assert_allclose(lv[1], matchability_reference(att[::-1], fq[::-1], fc[::-1],
+                                                             c[::-1], valid[::-1], 1.0), rtol=1e-5)
+    # gradient reaches the attention only (descriptors are stop-gradient) and is finite
+    ga, gq = jax.grad(lambda a, f: matchability_loss(a, f, fc, c, valid)[0], argnums=(0, 1))(
+        jnp.asarray(att), jnp.asarray(fq))
+    assert np.isfinite(np.asarray(ga)).all() and np.abs(np.asarray(ga)).sum() > 0
+    assert float(np.abs(np.asarray(gq)).sum()) == 0.0
+
+
+def test_matchability_loss_rewards_attention_on_matchable_clusters():
+    fa = np.eye(8, dtype=np.float32)[None]
+    c = (np.arange(8, dtype=np.float32)[:, None] * np.array([10, 0, 0], np.float32))[None]
+    fc = fa.copy()
+    fc[0, [0, 1]] = fc[0, [1, 0]]          # clusters 0 and 1 match each other's place: wrong
+    valid = np.ones((1, 8), bool)
+    good = np.full((1, 8), 3.0, np.float32)
+    good[0, :2] = 0.01                    # low attention where matching fails
+    bad = good[:, ::-1].copy()
+    l_good, aux = matchability_loss(good, fa, fc, c, valid)
+    l_bad, _ = matchability_loss(bad, fa, fc, c, valid)
+    assert float(aux["correct"]) == 0.75
+    assert float(l_good) < float(l_bad)
+    zero, _ = matchability_loss(good, fa, fc, c, ~valid)
+    assert float(zero) == 0.0

@@ -90,3 +90,45 @@ def test_bad_mode():
         make_train_step(CFG, "fast", "weak")
     with pytest.raises(ValueError, match="loss"):
         make_train_step(CFG, "full", "strong")
+
+
+def test_match_detector_loss_trains_the_detector_only():
+    from featnet_jax.train_loop import make_optimizer
+    import ml_collections
+    cfg = CFG.replace(detector_loss="match")
+    opt = ml_collections.ConfigDict({"name": "adam", "lr": 3e-3, "schedule": "constant",
+                                     "trainable": "detector"})
+    tx, _ = make_optimizer(opt, 10)
+    state = create_train_state(jax.random.PRNGKey(0), cfg, tx)
+    desc0 = jax.tree_util.tree_map(np.asarray, state.params["descriptor"])
+    det0 = jax.tree_util.tree_map(np.asarray, state.params["detector"])
+    step = make_train_step(cfg, "full", "weak+pose")
+    batch = _batch()
+    losses = []
+    for i in range(12):
+        state, m = step(state, batch, jax.random.PRNGKey(100 + i))
+        assert all(np.isfinite(float(v)) for v in m.values()), m
+        losses.append(float(m["match_loss"]))
+    assert 0 <= float(m["match_correct"]) <= 1 and 0 < float(m["match_prob"]) < 1
+    assert np.mean(losses[-3:]) < np.mean(losses[:2]), losses
+    same = jax.tree_util.tree_map(lambda a, b: np.array_equal(a, np.asarray(b)), desc0,
+                                  state.params["descriptor"])
+    assert all(jax.tree_util.tree_leaves(same))
+    moved = jax.tree_util.tree_map(lambda a, b: not np.array_equal(a, np.asarray(b)), det0,
+                                   state.params["detector"])
+    assert any(jax.tree_util.tree_leaves(moved))
+
+
+def test_match_detector_loss_needs_poses():
+    cfg = CFG.replace(detector_loss="match")
+    state = create_train_state(jax.random.PRNGKey(0), cfg, optax.adam(1e-3))
+    with pytest.raises(ValueError, match="pose"):
+        make_train_step(cfg, "full", "weak")(state, _batch(), jax.random.PRNGKey(0))
+    from featnet_jax.errors import UserError
+    from featnet_jax.train_loop import make_optimizer
+    import ml_collections
+    with pytest.raises(UserError, match="trainable"):
+        make_optimizer(ml_collections.ConfigDict({"lr": 1e-3, "trainable": "head"}), 10)
+    bad = CFG.replace(detector_loss="sharp")
+    with pytest.raises(ValueError, match="detector_loss"):
+        make_train_step(bad, "full", "weak")(state, _batch(), jax.random.PRNGKey(0))
