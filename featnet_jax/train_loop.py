@@ -129,7 +129,8 @@ def make_optimizer(opt: ml_collections.ConfigDict, num_steps: int
     if trainable not in TRAINABLE:
         raise UserError(f"unknown optimizer.trainable {trainable!r}; choose one of {TRAINABLE}")
     if trainable != "all":
-        # the other network is frozen: its updates are zero (its BatchNorm statistics still run)
+        # the other network is frozen: zero updates here, its BatchNorm statistics kept by the
+        # step (make_train_step(trainable=...))
         tx = optax.multi_transform(
             {"train": tx, "freeze": optax.set_to_zero()},
             lambda params: {name: jax.tree_util.tree_map(
@@ -363,10 +364,11 @@ def _initial_state(cfg: FeatNetConfig, key, tx, num_points: int):
 
 
 @functools.lru_cache(maxsize=8)
-def _train_step_fn(cfg: FeatNetConfig, mode: str, loss: str):
-    """``training.make_train_step``, compiled once per process for each (config, mode, loss)."""
+def _train_step_fn(cfg: FeatNetConfig, mode: str, loss: str, trainable: str = "all"):
+    """``training.make_train_step``, compiled once per process for each (config, mode, loss,
+    trainable)."""
     from featnet_jax.training import make_train_step
-    return make_train_step(cfg, mode=mode, loss=loss)
+    return make_train_step(cfg, mode=mode, loss=loss, trainable=trainable)
 
 
 def _run_phase(config, workdir: Path, phase: str, num_steps: int, offset: int, dataset,
@@ -414,7 +416,7 @@ def _run_phase(config, workdir: Path, phase: str, num_steps: int, offset: int, d
     summary["start_step"] = int(start)
 
     state = shd.replicate(state, mesh)
-    step_fn = _train_step_fn(cfg, phase, loss_name)
+    step_fn = _train_step_fn(cfg, phase, loss_name, config.optimizer.get("trainable", "all"))
     pipeline = make_pipeline(config, dataset, phase)
     rows = shd.process_batch_slice(int(config.batch_size))
     logger = logger_factory(offset + start)

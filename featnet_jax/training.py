@@ -83,7 +83,8 @@ def _forward(module: FeatNet, grouped, counts, use_detector: bool, orientation: 
 
 
 def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *,
-               config: FeatNetConfig, mode: str = "full", loss: str = "weak"):
+               config: FeatNetConfig, mode: str = "full", loss: str = "weak",
+               trainable: str = "all"):
     """One optimisation step on a batch of B triplets.
 
     Args:
@@ -176,19 +177,31 @@ def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *
         return total, (metrics, upd["batch_stats"])
 
     (total, (metrics, new_bs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    # keep the batch_stats of submodules that did not run (pretrain: the detector)
+    # keep the batch_stats of submodules that did not run (pretrain: the detector) or are frozen
     new_bs = {**state.batch_stats, **new_bs}
+    if trainable != "all":
+        new_bs = {name: (v if name == trainable else state.batch_stats[name])
+                  for name, v in new_bs.items()}
     metrics["loss"] = total
     metrics["grad_norm"] = optax.tree.norm(grads)
     new_state = state.apply_gradients(grads=grads, batch_stats=new_bs)
     return new_state, metrics
 
 
-def make_train_step(config: FeatNetConfig, mode: str = "full", loss: str = "weak"):
-    """The jitted step ``(state, batch, key) -> (state, metrics)``; the state is donated."""
+def make_train_step(config: FeatNetConfig, mode: str = "full", loss: str = "weak",
+                    trainable: str = "all"):
+    """The jitted step ``(state, batch, key) -> (state, metrics)``; the state is donated.
+
+    ``trainable`` ("all", "detector" or "descriptor") keeps the other network's BatchNorm
+    statistics; pair it with ``train_loop.make_optimizer``'s ``trainable``, which zeroes that
+    network's parameter updates.
+    """
     if mode not in MODES:
         raise ValueError(f"make_train_step: mode must be one of {MODES}, got {mode!r}")
     if loss not in LOSSES:
         raise ValueError(f"make_train_step: loss must be one of {LOSSES}, got {loss!r}")
-    fn = functools.partial(train_step, config=config, mode=mode, loss=loss)
+    if trainable not in ("all", "detector", "descriptor"):
+        raise ValueError(f"make_train_step: trainable must be all, detector or descriptor, "
+                         f"got {trainable!r}")
+    fn = functools.partial(train_step, config=config, mode=mode, loss=loss, trainable=trainable)
     return jax.jit(fn, donate_argnums=0)

@@ -102,7 +102,8 @@ def test_match_detector_loss_trains_the_detector_only():
     state = create_train_state(jax.random.PRNGKey(0), cfg, tx)
     desc0 = jax.tree_util.tree_map(np.asarray, state.params["descriptor"])
     det0 = jax.tree_util.tree_map(np.asarray, state.params["detector"])
-    step = make_train_step(cfg, "full", "weak+pose")
+    desc_bs0 = jax.tree_util.tree_map(np.asarray, state.batch_stats["descriptor"])
+    step = make_train_step(cfg, "full", "weak+pose", trainable="detector")
     batch = _batch()
     losses = []
     for i in range(12):
@@ -111,9 +112,11 @@ def test_match_detector_loss_trains_the_detector_only():
         losses.append(float(m["match_loss"]))
     assert 0 <= float(m["match_correct"]) <= 1 and 0 < float(m["match_prob"]) < 1
     assert np.mean(losses[-3:]) < np.mean(losses[:2]), losses
-    same = jax.tree_util.tree_map(lambda a, b: np.array_equal(a, np.asarray(b)), desc0,
-                                  state.params["descriptor"])
-    assert all(jax.tree_util.tree_leaves(same))
+    for before, after in ((desc0, state.params["descriptor"]),
+                          (desc_bs0, state.batch_stats["descriptor"])):
+        same = jax.tree_util.tree_map(lambda a, b: np.array_equal(a, np.asarray(b)), before,
+                                      after)
+        assert all(jax.tree_util.tree_leaves(same))
     moved = jax.tree_util.tree_map(lambda a, b: not np.array_equal(a, np.asarray(b)), det0,
                                    state.params["detector"])
     assert any(jax.tree_util.tree_leaves(moved))
