@@ -54,6 +54,10 @@ class FeatNetConfig:
       match_radius: metres within which a nearest descriptor counts as correct for "match" (the
         paper's precision criterion, 1 m).
       match_weight: weight of the matchability term.
+      pose_weighting: per-cluster weights of the pose term in phase 2: "uniform" (plain mean) or
+        "attention" (weighted by the detector's ``1 - exp(-attention)``, stop-gradient: with
+        ``detector_loss="match"`` the probability that the cluster matches, so the descriptor
+        is trained most where keypoints are detected, as the paper's attention-weighted loss).
     """
 
     radius: float = 2.0
@@ -85,6 +89,7 @@ class FeatNetConfig:
     detector_loss: str = "weak"
     match_radius: float = 1.0
     match_weight: float = 1.0
+    pose_weighting: str = "uniform"
 
     def replace(self, **kwargs: Any) -> "FeatNetConfig":
         return dataclasses.replace(self, **kwargs)

@@ -75,7 +75,7 @@ def alignment_triplet_loss(anchor: jax.Array, positive: jax.Array, negative: jax
 
 def pose_contrastive_loss(f_anchor: jax.Array, f_pos: jax.Array, centres: jax.Array,
                           valid: jax.Array, pos_margin: float = 0.1, neg_margin: float = 1.4,
-                          neg_radius: float = 4.0):
+                          neg_radius: float = 4.0, weights: jax.Array | None = None):
     """Hardest-negative contrastive loss over corresponding clusters (pose supervision).
 
     Cluster k of the anchor and cluster k of the positive are centred at the same world point.
@@ -90,6 +90,9 @@ def pose_contrastive_loss(f_anchor: jax.Array, f_pos: jax.Array, centres: jax.Ar
       valid: (B, K) bool, clusters with a usable correspondence.
       pos_margin, neg_margin: in descriptor distance units.
       neg_radius: metres.
+      weights: optional (B, K) non-negative per-cluster weights of the loss (e.g. the detector's
+        probability that the cluster is a keypoint); the loss is then their weighted mean over
+        valid clusters. None: plain mean.
 
     Returns:
       (loss scalar, aux) with aux = {'pos_dist', 'neg_dist': mean over valid clusters,
@@ -110,7 +113,8 @@ def pose_contrastive_loss(f_anchor: jax.Array, f_pos: jax.Array, centres: jax.Ar
     neg_term = 0.5 * (jnp.where(has_row, jnp.square(jnp.maximum(neg_margin - neg_row, 0.0)), 0.0)
                       + jnp.where(has_col, jnp.square(jnp.maximum(neg_margin - neg_col, 0.0)),
                                   0.0))
-    loss = jnp.sum(vf * (pos_term + neg_term)) / n_valid
+    wv = vf if weights is None else vf * weights
+    loss = jnp.sum(wv * (pos_term + neg_term)) / jnp.maximum(jnp.sum(wv), 1e-6)
     aux = {"pos_dist": jnp.sum(vf * d_pos) / n_valid,
            "neg_dist": jnp.sum(vf * jnp.where(has_row, neg_row, 0.0)) / n_valid,
            "valid": jnp.mean(vf)}

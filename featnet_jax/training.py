@@ -10,7 +10,8 @@ Losses: ``"weak"`` (the paper's alignment triplet loss), ``"pose"`` (pose-superv
 loss on corresponding clusters, synthetic data only), ``"weak+pose"`` (sum, the pose term weighted
 by ``config.pose_weight``). ``config.detector_loss="match"`` (with a pose loss, full mode) adds
 ``loss.matchability_loss`` in both directions of each anchor/positive pair, weighted by
-``config.match_weight``, and stops the alignment loss's gradient into the attention. With a pose loss, the positive's clusters of a triplet with
+``config.match_weight``, and stops the alignment loss's gradient into the attention;
+``config.pose_weighting="attention"`` weights the pose term's clusters by ``1 - exp(-attention)``. With a pose loss, the positive's clusters of a triplet with
 ``has_pose`` are centred at the anchor's FPS centres mapped into the positive frame, so that
 cluster k of both corresponds; a cluster whose ball in the positive holds fewer than
 ``config.pose_min_points`` points is not used by the pose term, and an empty one is not matched
@@ -109,6 +110,9 @@ def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *
     if config.detector_loss not in DETECTOR_LOSSES:
         raise ValueError(f"train_step: detector_loss must be one of {DETECTOR_LOSSES}, "
                          f"got {config.detector_loss!r}")
+    if config.pose_weighting not in ("uniform", "attention"):
+        raise ValueError(f"train_step: pose_weighting must be uniform or attention, "
+                         f"got {config.pose_weighting!r}")
     use_match = mode == "full" and config.detector_loss == "match"
     if use_match and not use_pose:
         raise ValueError("train_step: detector_loss='match' needs a pose loss "
@@ -157,8 +161,12 @@ def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *
             total = total + lw
             metrics.update(weak_loss=lw, **aux)
         if use_pose:
+            pose_w = None
+            if config.pose_weighting == "attention" and att is not None:
+                pose_w = jax.lax.stop_gradient(-jnp.expm1(-att[:b]))
             lp, aux = pose_contrastive_loss(fa, fp, centres[:b], valid, config.pose_pos_margin,
-                                            config.pose_neg_margin, config.pose_neg_radius)
+                                            config.pose_neg_margin, config.pose_neg_radius,
+                                            weights=pose_w)
             total = total + config.pose_weight * lp
             metrics.update(pose_loss=lp, **{f"pose_{n}": v for n, v in aux.items()})
         if use_match:
