@@ -174,3 +174,37 @@ def test_matchability_loss_rewards_attention_on_matchable_clusters():
     assert float(l_good) < float(l_bad)
     zero, _ = matchability_loss(good, fa, fc, c, ~valid)
     assert float(zero) == 0.0
+
+
+
+def pose_terms_reference(fa, fp, c, valid, pm, nm, nr):
+    """(B, K) per-cluster terms of the pose loss (zero for invalid clusters)."""
+    terms = np.zeros(valid.shape)
+    for b in range(len(fa)):
+        d = np.sqrt(((fa[b][:, None] - fp[b][None]) ** 2).sum(-1))
+        cd = np.sqrt(((c[b][:, None] - c[b][None]) ** 2).sum(-1))
+        far = (cd > nr) & valid[b][None, :] & valid[b][:, None]
+        for k in np.nonzero(valid[b])[0]:
+            neg = 0.0
+            if far[k].any():
+                neg += max(nm - d[k, far[k]].min(), 0) ** 2
+            if far[:, k].any():
+                neg += max(nm - d[far[:, k], k].min(), 0) ** 2
+            terms[b, k] = max(d[k, k] - pm, 0) ** 2 + 0.5 * neg
+    return terms
+
+
+def test_pose_loss_weights_give_the_weighted_mean():
+    rng = np.random.default_rng(5)
+    fa, fp = _desc(30), _desc(31)
+    c = rng.uniform(-10, 10, (3, 10, 3)).astype(np.float32)
+    valid = rng.uniform(size=(3, 10)) > 0.3
+    w = rng.uniform(0, 1, (3, 10)).astype(np.float32)
+    terms = pose_terms_reference(fa, fp, c, valid, 0.1, 1.4, 4.0)
+    np.testing.assert_allclose(terms.sum() / valid.sum(),
+                               pose_reference(fa, fp, c, valid, 0.1, 1.4, 4.0), rtol=1e-6)
+    loss, _ = jax.jit(pose_contrastive_loss)(fa, fp, c, valid, 0.1, 1.4, 4.0, w)
+    np.testing.assert_allclose(loss, (w * terms).sum() / (w * valid).sum(), rtol=1e-5)
+    ones, _ = pose_contrastive_loss(fa, fp, c, valid, 0.1, 1.4, 4.0, np.ones_like(w))
+    plain, _ = pose_contrastive_loss(fa, fp, c, valid, 0.1, 1.4, 4.0)
+    np.testing.assert_allclose(ones, plain, rtol=1e-6)

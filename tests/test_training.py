@@ -95,7 +95,7 @@ def test_bad_mode():
 def test_match_detector_loss_trains_the_detector_only():
     from featnet_jax.train_loop import make_optimizer
     import ml_collections
-    cfg = CFG.replace(detector_loss="match")
+    cfg = CFG.replace(detector_loss="match", pose_weighting="attention")
     opt = ml_collections.ConfigDict({"name": "adam", "lr": 3e-3, "schedule": "constant",
                                      "trainable": "detector"})
     tx, _ = make_optimizer(opt, 10)
@@ -132,6 +132,9 @@ def test_match_detector_loss_needs_poses():
     import ml_collections
     with pytest.raises(UserError, match="trainable"):
         make_optimizer(ml_collections.ConfigDict({"lr": 1e-3, "trainable": "head"}), 10)
+    with pytest.raises(ValueError, match="pose_weighting"):
+        make_train_step(CFG.replace(pose_weighting="top"), "full", "weak+pose")(
+            state, _batch(), jax.random.PRNGKey(0))
     bad = CFG.replace(detector_loss="sharp")
     with pytest.raises(ValueError, match="detector_loss"):
         make_train_step(bad, "full", "weak")(state, _batch(), jax.random.PRNGKey(0))
