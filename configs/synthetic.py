@@ -8,7 +8,8 @@ r"""Synthetic drives from the simulator (``experiments.make_synthetic``), with e
   # run 4 of BUILD_NOTES.md: fine-tune only the detector of a trained run with the "match" loss
   python -m experiments.train --dataset=synthetic --data_dir=DATA --workdir=RUN4 --phase=full \
       --set init_from=RUN/checkpoints/full/750 --set init_parts=all --set full_steps=800 \
-      --set optimizer.trainable=detector --set optimizer.warmup_steps=0
+      --set optimizer.trainable=detector --set model.pose_weighting=uniform \
+      --set optimizer.warmup_steps=0
 
 Faster than the paper's recipe, because a CPU affords a few thousand steps rather than the
 paper's ~250k (34 h on a GPU), and why:
@@ -24,6 +25,9 @@ paper's ~250k (34 h on a GPU), and why:
   loss.matchability_loss) instead of only through the weak loss's attention weights, which are
   near zero once its margin is met; on the shipped weights this took synthetic registration
   success from 92 % to 98 % (BUILD_NOTES.md section 3, run 4);
+* pose_weighting "attention": the pose term weighted by that probability, so the descriptor is
+  trained most where keypoints are detected, as the paper weights its loss by attention (run 5:
+  real-pair precision 15.3 % -> 17.0 %, RANSAC iterations 4,243 -> 2,654);
 * orientation "pca" (each cluster's principal x-y axis): the learned orientation trained on the
   simulator did not transfer to the real Oxford scans (BUILD_NOTES.md section 3, item 2);
 * phases by steps (not epochs): 400 pretrain + 3,000 full steps; frequent validation/checkpoints.
@@ -42,6 +46,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.dataset = "synthetic"
     c.loss = "weak+pose"
     c.model.detector_loss = "match"
+    c.model.pose_weighting = "attention"
     c.model.orientation = "pca"   # the learned orientation did not transfer to real scans (run 1)
     c.model.num_clusters = 256
     c.optimizer.lr = 1e-3

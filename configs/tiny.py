@@ -20,6 +20,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.dataset = "synthetic"
     c.loss = "weak+pose"
     c.model.detector_loss = "match"   # as configs/synthetic.py
+    c.model.pose_weighting = "attention"
     c.model.num_clusters = 16
     c.model.nsample = 8
     c.num_points = 256
