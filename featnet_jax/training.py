@@ -11,8 +11,9 @@ loss on corresponding clusters, synthetic data only), ``"weak+pose"`` (sum, the 
 by ``config.pose_weight``). ``config.detector_loss="match"`` (with a pose loss, full mode) adds
 ``loss.matchability_loss`` in both directions of each anchor/positive pair, weighted by
 ``config.match_weight``, and stops the alignment loss's gradient into the attention;
-``config.pose_weighting="attention"`` weights the pose term's clusters by ``1 - exp(-attention)``. With a pose loss, the positive's clusters of a triplet with
-``has_pose`` are centred at the anchor's FPS centres mapped into the positive frame, so that
+``config.pose_weighting="attention"`` weights the pose term's clusters by
+``1 - exp(-attention)``. With a pose loss, the positive's clusters of a triplet with ``has_pose``
+are centred at the anchor's FPS centres mapped into the positive frame, so that
 cluster k of both corresponds; a cluster whose ball in the positive holds fewer than
 ``config.pose_min_points`` points is not used by the pose term, and an empty one is not matched
 by the weak loss.
@@ -93,13 +94,17 @@ def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *
       batch: {'anchor', 'positive', 'negative': (B, N, 3) float32 metres,
         'T_pos_to_anchor': (B, 4, 4), 'has_pose': (B,) bool}; the last two only for pose losses.
       key: PRNG key (ball-query subsets).
-      config: static settings (radius, nsample, num_clusters = K, margin, pose_*).
+      config: static settings (radius, nsample, num_clusters = K, margin, pose_*,
+        detector_loss, match_*, pose_weighting).
       mode: "pretrain" or "full".
       loss: "weak", "pose" or "weak+pose".
+      trainable: "all", or the one network ("detector" / "descriptor") whose BatchNorm
+        statistics are updated (the optimiser freezes the other's parameters).
 
     Returns:
       (new state, metrics dict of scalars: loss, d_pos, d_neg, satisfied, attention_mean/std/max,
-      grad_norm, and pose_loss / pose_valid / pose_pos_dist / pose_neg_dist for pose losses).
+      grad_norm, pose_loss / pose_valid / pose_pos_dist / pose_neg_dist for pose losses, and
+      match_loss / match_correct / match_prob with detector_loss "match").
     """
     if mode not in MODES:
         raise ValueError(f"train_step: mode must be one of {MODES}, got {mode!r}")
