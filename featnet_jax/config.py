@@ -11,6 +11,11 @@ import json
 from typing import Any
 
 
+DETECTOR_LOSSES = ("weak", "match")
+POSE_WEIGHTINGS = ("uniform", "attention")
+TRAINABLE = ("all", "detector", "descriptor")   # optimizer.trainable: what a run updates
+
+
 @dataclasses.dataclass(frozen=True)
 class FeatNetConfig:
     """Model, clustering and inference settings.
@@ -90,6 +95,14 @@ class FeatNetConfig:
     match_radius: float = 1.0
     match_weight: float = 1.0
     pose_weighting: str = "uniform"
+
+    def __post_init__(self):
+        if self.detector_loss not in DETECTOR_LOSSES:
+            raise ValueError(f"detector_loss must be one of {DETECTOR_LOSSES}, "
+                             f"got {self.detector_loss!r}")
+        if self.pose_weighting not in POSE_WEIGHTINGS:
+            raise ValueError(f"pose_weighting must be one of {POSE_WEIGHTINGS}, "
+                             f"got {self.pose_weighting!r}")
 
     def replace(self, **kwargs: Any) -> "FeatNetConfig":
         return dataclasses.replace(self, **kwargs)

@@ -40,7 +40,7 @@ import optax
 
 from featnet_jax import sharding as shd
 from featnet_jax.checkpointing import PhaseCheckpointer, phase_dir, restore_variables
-from featnet_jax.config import FeatNetConfig
+from featnet_jax.config import TRAINABLE, FeatNetConfig
 from featnet_jax.errors import CheckpointError, UserError
 
 log = logging.getLogger(__name__)
@@ -69,6 +69,10 @@ def phase_loss(config: ml_collections.ConfigDict, phase: str) -> str:
         loss = config.pretrain_loss
     if loss not in LOSSES:
         raise UserError(f"unknown loss {loss!r}; choose one of {LOSSES}")
+    if phase == "full" and config.model.get("detector_loss") == "match" and "pose" not in loss:
+        raise UserError(f"model.detector_loss='match' is supervised by poses and needs loss "
+                        f"'pose' or 'weak+pose' (got {loss!r}); use model.detector_loss=weak "
+                        f"for the weak loss alone")
     return loss
 
 
@@ -104,9 +108,6 @@ def make_schedule(opt: ml_collections.ConfigDict, num_steps: int) -> optax.Sched
         return main
     return optax.join_schedules(
         [optax.linear_schedule(lr / warmup, lr, warmup), main], [warmup])
-
-
-TRAINABLE = ("all", "detector", "descriptor")
 
 
 def make_optimizer(opt: ml_collections.ConfigDict, num_steps: int

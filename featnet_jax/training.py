@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import optax
 from flax.training import train_state
 
-from featnet_jax.config import FeatNetConfig
+from featnet_jax.config import TRAINABLE, FeatNetConfig
 from featnet_jax.grouping import ball_query, group_points, rotate_z
 from featnet_jax.loss import alignment_triplet_loss, matchability_loss, pose_contrastive_loss
 from featnet_jax.model import FeatNet
@@ -38,7 +38,6 @@ from featnet_jax.sampling import farthest_point_sample
 
 MODES = ("pretrain", "full")
 LOSSES = ("weak", "pose", "weak+pose")
-DETECTOR_LOSSES = ("weak", "match")
 
 
 class TrainState(train_state.TrainState):
@@ -112,12 +111,6 @@ def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *
         raise ValueError(f"train_step: loss must be one of {LOSSES}, got {loss!r}")
     use_weak = loss in ("weak", "weak+pose")
     use_pose = loss in ("pose", "weak+pose")
-    if config.detector_loss not in DETECTOR_LOSSES:
-        raise ValueError(f"train_step: detector_loss must be one of {DETECTOR_LOSSES}, "
-                         f"got {config.detector_loss!r}")
-    if config.pose_weighting not in ("uniform", "attention"):
-        raise ValueError(f"train_step: pose_weighting must be uniform or attention, "
-                         f"got {config.pose_weighting!r}")
     use_match = mode == "full" and config.detector_loss == "match"
     if use_match and not use_pose:
         raise ValueError("train_step: detector_loss='match' needs a pose loss "
@@ -213,8 +206,8 @@ def make_train_step(config: FeatNetConfig, mode: str = "full", loss: str = "weak
         raise ValueError(f"make_train_step: mode must be one of {MODES}, got {mode!r}")
     if loss not in LOSSES:
         raise ValueError(f"make_train_step: loss must be one of {LOSSES}, got {loss!r}")
-    if trainable not in ("all", "detector", "descriptor"):
-        raise ValueError(f"make_train_step: trainable must be all, detector or descriptor, "
+    if trainable not in TRAINABLE:
+        raise ValueError(f"make_train_step: trainable must be one of {TRAINABLE}, "
                          f"got {trainable!r}")
     fn = functools.partial(train_step, config=config, mode=mode, loss=loss, trainable=trainable)
     return jax.jit(fn, donate_argnums=0)

@@ -133,8 +133,17 @@ def test_match_detector_loss_needs_poses():
     with pytest.raises(UserError, match="trainable"):
         make_optimizer(ml_collections.ConfigDict({"lr": 1e-3, "trainable": "head"}), 10)
     with pytest.raises(ValueError, match="pose_weighting"):
-        make_train_step(CFG.replace(pose_weighting="top"), "full", "weak+pose")(
-            state, _batch(), jax.random.PRNGKey(0))
-    bad = CFG.replace(detector_loss="sharp")
+        CFG.replace(pose_weighting="top")
     with pytest.raises(ValueError, match="detector_loss"):
-        make_train_step(bad, "full", "weak")(state, _batch(), jax.random.PRNGKey(0))
+        CFG.replace(detector_loss="sharp")
+    # from a training config: one clear UserError line each, before anything is compiled
+    import configs
+    from featnet_jax.train_loop import model_config, phase_loss
+    c = configs.get_config("synthetic")
+    c.model.detector_loss = "sharp"
+    with pytest.raises(UserError, match="config.model: detector_loss"):
+        model_config(c)
+    c.model.detector_loss, c.loss = "match", "weak"
+    with pytest.raises(UserError, match="needs loss 'pose' or 'weak\\+pose'"):
+        phase_loss(c, "full")
+    assert phase_loss(c, "pretrain") == "weak"
