@@ -35,17 +35,19 @@ def time_fn(fn: Callable[[], Any], runs: int = 5, warmup: int = 1) -> dict[str, 
             "max_s": max(times), "runs": runs}
 
 
-def matmul_peak_gflops(n: int = 2048, runs: int = 5) -> float:
-    """Measured float32 matmul throughput (GFLOP/s) of an n x n x n product on this machine."""
-    return gemm_gflops(n, n, n, runs=runs)
+def matmul_peak_gflops(n: int = 2048, runs: int = 5, dtype: str = "float32") -> float:
+    """Measured matmul throughput (GFLOP/s) of an n x n x n product on this machine
+    (``dtype="bfloat16"``: bfloat16 operands, float32 accumulation)."""
+    return gemm_gflops(n, n, n, runs=runs, dtype=dtype)
 
 
-def gemm_gflops(m: int, k: int, n: int, runs: int = 3) -> float:
-    """Measured float32 throughput (GFLOP/s) of one (m, k) @ (k, n) product: the rate this
-    machine reaches on a layer's tall, thin shape, usually far below the square ``n^3`` peak."""
-    a = jax.random.normal(jax.random.PRNGKey(0), (m, k), jnp.float32)
-    b = jax.random.normal(jax.random.PRNGKey(1), (k, n), jnp.float32)
-    f = jax.jit(lambda x, y: x @ y)
+def gemm_gflops(m: int, k: int, n: int, runs: int = 3, dtype: str = "float32") -> float:
+    """Measured throughput (GFLOP/s) of one (m, k) @ (k, n) product: the rate this machine
+    reaches on a layer's tall, thin shape, usually far below the square ``n^3`` peak.
+    ``dtype="bfloat16"``: operands stored as bfloat16, float32 accumulation and result."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (m, k), jnp.float32).astype(dtype)
+    b = jax.random.normal(jax.random.PRNGKey(1), (k, n), jnp.float32).astype(dtype)
+    f = jax.jit(lambda x, y: jnp.dot(x, y, preferred_element_type=jnp.float32))
     t = time_fn(lambda: f(a, b), runs=runs)
     return 2.0 * m * k * n / t["min_s"] / 1e9
 

@@ -1,11 +1,13 @@
 """Speed of ``detect_and_describe`` on the 16,384-point Oxford example cloud, beside Open3D.
 
-    python benchmarks/inference.py [--runs 7] [--no-open3d]
+    python benchmarks/inference.py [--runs 7] [--no-open3d] [--dtypes float32,bfloat16]
 
-Reports the compile time (first call) apart from the median of ``--runs`` calls after it, the
-achieved GFLOP/s of the matrix products beside this machine's float32 matmul peak measured in the
-same run, Open3D's time for normals + ISS keypoints + FPFH (r = 2 m) on the same cloud and the
-ratio, and the load average (other processes distort timings). The last line is one JSON object.
+Reports, for each ``matmul_dtype`` (float32, and bfloat16 mixed precision), the compile time
+(first call) apart from the median of ``--runs`` calls after it and the achieved GFLOP/s of the
+matrix products beside this machine's matmul peak of that type measured in the same run, then
+Open3D's time for normals + ISS keypoints + FPFH (r = 2 m) on the same cloud and the ratios, and
+the load average (other processes distort timings). The last line is one JSON object (the
+float32 figures under the plain keys, bfloat16 ones with a ``bf16_`` prefix).
 Weights: the packaged default weights when present, else random ones (timing does not depend on
 the values).
 """
@@ -99,54 +101,75 @@ def main(argv=None) -> None:
     ap.add_argument("--runs", type=int, default=7)
     ap.add_argument("--no-open3d", action="store_true", help="skip the Open3D baseline")
     ap.add_argument("--chunk-size", type=int, default=FeatNetConfig().chunk_size)
+    ap.add_argument("--dtypes", default="float32,bfloat16",
+                    help="comma-separated matmul_dtype values to time, side by side")
     args = ap.parse_args(argv)
+    dtypes = [d for d in args.dtypes.split(",") if d]
 
     points = load_cloud()
     variables, config, wsrc = get_variables(FeatNetConfig(chunk_size=args.chunk_size), points)
     pts = jnp.asarray(points)
     load_before = _common.machine_load()["load1"]
-    peak = _common.matmul_peak_gflops()
+    flops = matmul_flops(len(points), config)
     # the detector's widest layer on one tile of centres (128 centres x nsample points)
     tile_rows = 128 * config.nsample
-    layer_rate = _common.gemm_gflops(tile_rows, config.detector_mlp[-2], config.detector_mlp[-1],
-                                     runs=20)
-    t = _common.time_fn(lambda: detect_and_describe(variables, pts, config=config),
-                        runs=args.runs)
-    feats = detect_and_describe(variables, pts, config=config)
-    compile_s = t["first_s"] - t["median_s"]
-    flops = matmul_flops(len(points), config)
-    gflops = flops / t["median_s"] / 1e9
+    rows = {}
+    for dt in dtypes:
+        cfg = config.replace(matmul_dtype=dt)
+        peak = _common.matmul_peak_gflops(dtype=dt)
+        layer_rate = _common.gemm_gflops(tile_rows, config.detector_mlp[-2],
+                                         config.detector_mlp[-1], runs=20, dtype=dt)
+        t = _common.time_fn(lambda: detect_and_describe(variables, pts, config=cfg),
+                            runs=args.runs)
+        feats = detect_and_describe(variables, pts, config=cfg)
+        rows[dt] = dict(t=t, peak=peak, layer_rate=layer_rate, num_valid=int(feats.num_valid),
+                        compile_s=t["first_s"] - t["median_s"],
+                        gflops=flops / t["median_s"] / 1e9)
     o3d_s = None if args.no_open3d else time_open3d(points, max(3, args.runs // 2))
     load_after = _common.machine_load()["load1"]
 
     print(f"detect_and_describe on {os.path.basename(CLOUD)}: {len(points)} points, {wsrc}, "
-          f"M = {config.max_keypoints}, chunk_size = {config.chunk_size}")
-    print(f"  valid keypoints          {int(feats.num_valid)}")
-    print(f"  compile (first call - median)  {compile_s:8.3f} s")
-    print(f"  median of {args.runs} runs       {t['median_s']:8.3f} s "
-          f"(min {t['min_s']:.3f}, max {t['max_s']:.3f})")
-    print(f"  matrix products          {flops / 1e9:8.1f} GFLOP -> {gflops:.1f} GFLOP/s "
-          f"(float32 matmul peak measured now: {peak:.1f} GFLOP/s, "
-          f"floor {flops / 1e9 / peak:.3f} s)")
-    print(f"  widest layer on a tile   {layer_rate:8.1f} GFLOP/s as one ({tile_rows} x "
-          f"{config.detector_mlp[-2]}) @ ({config.detector_mlp[-2]} x "
-          f"{config.detector_mlp[-1]}) product -> {flops / 1e9 / layer_rate:.3f} s at that rate")
+          f"M = {config.max_keypoints}, chunk_size = {config.chunk_size}; "
+          f"matrix products {flops / 1e9:.1f} GFLOP")
+    for dt, r in rows.items():
+        t = r["t"]
+        print(f"  matmul_dtype={dt}")
+        print(f"    valid keypoints          {r['num_valid']}")
+        print(f"    compile (first call - median)  {r['compile_s']:8.3f} s")
+        print(f"    median of {args.runs} runs       {t['median_s']:8.3f} s "
+              f"(min {t['min_s']:.3f}, max {t['max_s']:.3f}; target <= 0.45 s)")
+        print(f"    matrix products at       {r['gflops']:8.1f} GFLOP/s ({dt} matmul peak measured "
+              f"now: {r['peak']:.1f} GFLOP/s, floor {flops / 1e9 / r['peak']:.3f} s)")
+        print(f"    widest layer on a tile   {r['layer_rate']:8.1f} GFLOP/s as one ({tile_rows} x "
+              f"{config.detector_mlp[-2]}) @ ({config.detector_mlp[-2]} x "
+              f"{config.detector_mlp[-1]}) product -> {flops / 1e9 / r['layer_rate']:.3f} s at "
+              f"that rate")
+        if o3d_s is not None:
+            print(f"    ratio ours / Open3D      {t['median_s'] / o3d_s:8.2f}")
+    if "float32" in rows and "bfloat16" in rows:
+        print(f"  bfloat16 / float32 time  {rows['bfloat16']['t']['median_s'] / rows['float32']['t']['median_s']:8.2f}")
     if o3d_s is not None:
-        print(f"  Open3D normals + ISS + FPFH (r = 2 m)  {o3d_s:8.3f} s   "
-              f"ratio ours / Open3D = {t['median_s'] / o3d_s:.2f}")
+        print(f"  Open3D normals + ISS + FPFH (r = 2 m)  {o3d_s:8.3f} s")
     print(f"  load average (1 min) before {load_before:.2f}, after {load_after:.2f} "
           f"on {os.cpu_count()} CPUs; jax {jax.__version__} on {jax.devices()[0].platform}")
-    _common.print_json({
-        "median_s": round(t["median_s"], 4), "min_s": round(t["min_s"], 4),
-        "compile_s": round(compile_s, 3),
-        "open3d_s": None if o3d_s is None else round(o3d_s, 4),
-        "ratio": None if o3d_s is None else round(t["median_s"] / o3d_s, 3),
-        "gflops": round(gflops, 1), "matmul_peak_gflops": round(peak, 1),
-        "layer_gemm_gflops": round(layer_rate, 1),
-        "floor_at_layer_rate_s": round(flops / 1e9 / layer_rate, 3),
-        "gflop": round(flops / 1e9, 2), "num_points": len(points),
-        "num_valid": int(feats.num_valid), "load1_before": load_before,
-        "load1_after": load_after, "weights": wsrc})
+    out = {"gflop": round(flops / 1e9, 2), "num_points": len(points),
+           "open3d_s": None if o3d_s is None else round(o3d_s, 4),
+           "load1_before": load_before, "load1_after": load_after, "weights": wsrc}
+    for dt, r in rows.items():
+        pre = "" if dt == "float32" else "bf16_"
+        t = r["t"]
+        out.update({
+            pre + "median_s": round(t["median_s"], 4), pre + "min_s": round(t["min_s"], 4),
+            pre + "compile_s": round(r["compile_s"], 3),
+            pre + "ratio": None if o3d_s is None else round(t["median_s"] / o3d_s, 3),
+            pre + "gflops": round(r["gflops"], 1), pre + "matmul_peak_gflops": round(r["peak"], 1),
+            pre + "layer_gemm_gflops": round(r["layer_rate"], 1),
+            pre + "floor_at_layer_rate_s": round(flops / 1e9 / r["layer_rate"], 3),
+            pre + "num_valid": r["num_valid"]})
+    if "float32" in rows and "bfloat16" in rows:
+        out["bf16_over_f32"] = round(rows["bfloat16"]["t"]["median_s"]
+                                     / rows["float32"]["t"]["median_s"], 3)
+    _common.print_json(out)
 
 
 if __name__ == "__main__":

@@ -34,3 +34,7 @@ def define_model_flags() -> None:
     flags.DEFINE_float("beta", None, "Drop keypoints with attention < beta * max attention "
                        "(default from the weights' config: 0.01).")
     flags.DEFINE_integer("max_keypoints", None, "Keypoints kept per cloud, M (default 1024).")
+    flags.DEFINE_enum("matmul_dtype", None, ["float32", "bfloat16"],
+                      "Operand type of the networks' per-point matrix products (default from the "
+                      "weights' config: float32). bfloat16: mixed precision, ~1.5x faster "
+                      "detect_and_describe on CPUs with AVX512-BF16/AMX, slower without them.")

@@ -128,7 +128,8 @@ def main(argv):
         variables, config, wname = protocol.load_model(FLAGS.checkpoint)
     else:
         variables, config, wname = None, protocol.FeatNetConfig(), None
-    config = protocol.inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints)
+    config = protocol.inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
+                                      FLAGS.matmul_dtype)
     rcfg = protocol.ransac_config(FLAGS.ransac_threshold, FLAGS.ransac_max_iterations)
     settings = protocol.EvalSettings(num_points=FLAGS.num_points, rotate=FLAGS.rotate,
                                      trials=trials, seed=FLAGS.seed)
@@ -143,6 +144,7 @@ def main(argv):
                     "weights": wname, "trials": trials, "seed": FLAGS.seed,
                     "max_pairs": FLAGS.max_pairs, "num_points": FLAGS.num_points,
                     "rotate": FLAGS.rotate, "nms_radius": config.nms_radius, "beta": config.beta,
+                    "matmul_dtype": config.matmul_dtype,
                     "max_keypoints": config.max_keypoints, "ransac_threshold": rcfg.threshold,
                     "ransac_max_iterations": rcfg.max_iterations, "wall_s": wall,
                     "rre_definition": metrics.RRE_DEFINITION}

@@ -99,7 +99,8 @@ def main(argv):
         raise UserError("pass --data_dir (folder of clouds) and --output_dir")
     paths = list_clouds(FLAGS.data_dir)
     variables, config, wname = protocol.load_model(FLAGS.checkpoint)
-    config = protocol.inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints)
+    config = protocol.inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
+                                      FLAGS.matmul_dtype)
     os.makedirs(FLAGS.output_dir, exist_ok=True)
     print(f"{len(paths)} clouds, {len(jax.devices())} device(s) "
           f"({jax.devices()[0].platform}), weights: {wname}")

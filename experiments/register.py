@@ -79,7 +79,8 @@ def main(argv):
 
     t0 = time.perf_counter()
     variables, config, weights_name = protocol.load_model(FLAGS.checkpoint)
-    config = protocol.inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints)
+    config = protocol.inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
+                                      FLAGS.matmul_dtype)
     ransac_config = protocol.ransac_config(FLAGS.ransac_threshold, FLAGS.ransac_max_iterations)
     t_load = time.perf_counter() - t0
 

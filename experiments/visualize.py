@@ -43,7 +43,8 @@ def main(argv):
     if not FLAGS.cloud:
         raise UserError("pass --cloud (a point cloud file)")
     variables, config, wname = protocol.load_model(FLAGS.checkpoint)
-    config = protocol.inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints)
+    config = protocol.inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
+                                      FLAGS.matmul_dtype)
     points = protocol.load_cloud(FLAGS.cloud, FLAGS.cols, config.min_points)
     if FLAGS.num_points:
         rng = np.random.default_rng(FLAGS.seed)

@@ -14,6 +14,7 @@ from typing import Any
 DETECTOR_LOSSES = ("weak", "match")
 POSE_WEIGHTINGS = ("uniform", "attention")
 TRAINABLE = ("all", "detector", "descriptor")   # optimizer.trainable: what a run updates
+MATMUL_DTYPES = ("float32", "bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +64,11 @@ class FeatNetConfig:
         "attention" (weighted by the detector's ``1 - exp(-attention)``, stop-gradient: with
         ``detector_loss="match"`` the probability that the cluster matches, so the descriptor
         is trained most where keypoints are detected, as the paper's attention-weighted loss).
+      matmul_dtype: operand type of the per-point layers' matrix products: "float32" or
+        "bfloat16" (mixed precision: operands rounded to bfloat16, products accumulated in
+        float32, in the forward and the backward pass; parameters, BatchNorm and everything else
+        stay float32). Speed only, at bfloat16 rounding (~0.4 % relative per operand): about 2x
+        faster products on CPUs with AVX512-BF16/AMX and on GPUs, slower on CPUs without them.
     """
 
     radius: float = 2.0
@@ -95,6 +101,7 @@ class FeatNetConfig:
     match_radius: float = 1.0
     match_weight: float = 1.0
     pose_weighting: str = "uniform"
+    matmul_dtype: str = "float32"
 
     def __post_init__(self):
         if self.detector_loss not in DETECTOR_LOSSES:
@@ -103,6 +110,9 @@ class FeatNetConfig:
         if self.pose_weighting not in POSE_WEIGHTINGS:
             raise ValueError(f"pose_weighting must be one of {POSE_WEIGHTINGS}, "
                              f"got {self.pose_weighting!r}")
+        if self.matmul_dtype not in MATMUL_DTYPES:
+            raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, "
+                             f"got {self.matmul_dtype!r}")
 
     def replace(self, **kwargs: Any) -> "FeatNetConfig":
         return dataclasses.replace(self, **kwargs)

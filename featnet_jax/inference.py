@@ -30,7 +30,7 @@ from featnet_jax.config import FeatNetConfig
 from featnet_jax.errors import PointCloudError
 from featnet_jax.features import Features
 from featnet_jax.grouping import ball_query, group_points, rotate_z
-from featnet_jax.model import FeatNet
+from featnet_jax.model import FeatNet, matmul
 from featnet_jax.orientation import cluster_angles
 
 __all__ = ["nms", "detect_and_describe", "detect", "ball_query_pruned"]
@@ -139,6 +139,24 @@ def nms(points: jax.Array, scores: jax.Array, radius: float, num_neighbors: int 
 # Ball query with spatial pruning (same result as grouping.ball_query)
 # ----------------------------------------------------------------------------------------------
 
+def _prefix_count(mask: jax.Array, piece: int = 128) -> jax.Array:
+    """``cumsum(mask, axis=-1)`` as int32 for a bool ``mask (..., L)``.
+
+    XLA:CPU's cumulative sum over a long axis is slow (a (16,384 x 1,280) one took 0.11 s); here
+    each piece of ``piece`` entries is summed by one small matrix product with an upper-triangular
+    matrix of ones (bfloat16 operands, float32 accumulation: exact, every partial count is an
+    integer <= piece <= 256), and the pieces' totals by a short cumsum.
+    """
+    *lead, n = mask.shape
+    if n % piece or piece > 256:
+        return jnp.cumsum(mask.astype(jnp.int32), axis=-1)
+    x = mask.astype(jnp.bfloat16).reshape(*lead, n // piece, piece)
+    upper = jnp.triu(jnp.ones((piece, piece), jnp.bfloat16))
+    c = jnp.dot(x, upper, preferred_element_type=jnp.float32).astype(jnp.int32)
+    tot = c[..., -1]
+    return (c + (jnp.cumsum(tot, axis=-1) - tot)[..., None]).reshape(mask.shape)
+
+
 _XBITS = 24          # x quantisation of the sort key: row * 2**25 + x_q, x_q < 2**24 + 1
 
 
@@ -225,7 +243,7 @@ def _ball_query_pruned(points, centres, radius, nsample, capacity, block_size, m
         d2 = ((c[:, :, None, 0] - p[:, None, :, 0]) ** 2
               + (c[:, :, None, 1] - p[:, None, :, 1]) ** 2
               + (c[:, :, None, 2] - p[:, None, :, 2]) ** 2)    # (G, b, cap)
-        csum = jnp.cumsum((d2 <= r2).astype(jnp.int32), axis=-1)
+        csum = _prefix_count(d2 <= r2)
         slot = jax.vmap(jax.vmap(lambda row: jnp.searchsorted(row, targets, side="left")))(csum)
         cnt = jnp.minimum(csum[..., -1], nsample)
         idx = jnp.take_along_axis(cnd[:, None, :], jnp.minimum(slot, cap - 1), axis=-1)
@@ -303,8 +321,9 @@ def _detector_layers(variables, config: FeatNetConfig):
     return point, head, att, ori
 
 
-def _detector_chunk(table, centre_ids, idx, point, head, att, ori):
-    """Detector for C centres whose balls are ``idx (C, ns)``; ``table (N, c1)`` = first layer.
+def _detector_chunk(table, centre_ids, idx, point, head, att, ori, dtype="float32"):
+    """Detector for C centres whose balls are ``idx (C, ns)``; ``table (N, c1)`` = first layer;
+    ``dtype``: operand type of the per-point products (``config.matmul_dtype``).
 
     Returns attention (C,) and orientation (C,) radians.
     """
@@ -316,10 +335,10 @@ def _detector_chunk(table, centre_ids, idx, point, head, att, ori):
     else:
         h = jax.nn.relu(h).reshape(c * ns, -1)
         for w, b in point[1:-1]:
-            h = jax.nn.relu(h @ w + b)
+            h = jax.nn.relu(matmul(h, w, dtype) + b)
         w, b = point[-1]
         # max over the points commutes with the monotone (+ b, ReLU) of the last layer
-        h = jax.nn.relu(jnp.max((h @ w).reshape(c, ns, -1), axis=1) + b)
+        h = jax.nn.relu(jnp.max(matmul(h, w, dtype).reshape(c, ns, -1), axis=1) + b)
     for w, b in head:
         h = jax.nn.relu(h @ w + b)
     a = jax.nn.softplus(h @ att[0] + att[1])[:, 0]
@@ -344,7 +363,8 @@ def _detect_all(variables, pc, idx, config: FeatNetConfig):
     pad = n_chunks * c - n
     ids = jnp.arange(n + pad, dtype=jnp.int32) % n
     idx_p = jnp.maximum(jnp.concatenate([idx, idx[:pad]]) if pad else idx, 0)
-    fn = lambda a: _detector_chunk(table, a[0], a[1], point, head, att, ori)
+    fn = lambda a: _detector_chunk(table, a[0], a[1], point, head, att, ori,
+                                   config.matmul_dtype)
     a, o = jax.lax.map(fn, (ids.reshape(n_chunks, c), idx_p.reshape(n_chunks, c, -1)))
     return a.reshape(-1)[:n], o.reshape(-1)[:n]
 

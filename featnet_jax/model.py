@@ -14,6 +14,8 @@ Implementation notes (no effect on the function computed):
   transposes flax's generic BatchNorm produced.
 - The descriptor's Dense on ``concat(point feature, pooled feature)`` is computed as
   ``h @ W[:64] + (pooled @ W[64:])`` broadcast over the points: the same product, half the FLOPs.
+- Every per-point product goes through :func:`matmul`, which with ``matmul_dtype="bfloat16"``
+  rounds its operands to bfloat16 and accumulates in float32 (forward and backward).
 """
 from __future__ import annotations
 
@@ -27,6 +29,50 @@ import jax.numpy as jnp
 from featnet_jax.config import FeatNetConfig
 
 _INIT = nn.initializers.variance_scaling(2.0, "fan_in", "truncated_normal")  # He init
+# products with fewer input channels (the first layer, on x y z) stay float32 under a bfloat16
+# matmul_dtype: nothing to gain, and the coordinates keep their precision
+MIN_BF16_INPUTS = 16
+
+
+@jax.custom_vjp
+def _matmul_bf16(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    return jnp.dot(x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16),
+                   preferred_element_type=jnp.float32)
+
+
+def _matmul_bf16_fwd(x, kernel):
+    xb, kb = x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16)
+    return jnp.dot(xb, kb, preferred_element_type=jnp.float32), (xb, kb)
+
+
+def _matmul_bf16_bwd(res, g):
+    xb, kb = res
+    gb = g.astype(jnp.bfloat16)
+    # contractions written as dot_general, without materialising kb.T / xb.T
+    dx = jax.lax.dot_general(gb, kb, (((1,), (1,)), ((), ())),
+                             preferred_element_type=jnp.float32)
+    dk = jax.lax.dot_general(xb, gb, (((0,), (0,)), ((), ())),
+                             preferred_element_type=jnp.float32)
+    return dx, dk
+
+
+_matmul_bf16.defvjp(_matmul_bf16_fwd, _matmul_bf16_bwd)
+
+
+def matmul(x: jax.Array, kernel: jax.Array, dtype: str = "float32") -> jax.Array:
+    """``x (R, C_in) @ kernel (C_in, C_out) -> (R, C_out)`` float32.
+
+    ``dtype="bfloat16"``: mixed precision (Micikevicius et al., ICLR 2018; bfloat16 as on TPUs):
+    both operands are rounded to bfloat16 and the products accumulated in float32; the backward
+    pass does the same with the cotangent rounded to bfloat16 (dx = g W^T, dW = x^T g). The
+    inputs' float32 values are otherwise untouched. Products with fewer than
+    ``MIN_BF16_INPUTS`` input channels stay float32.
+    """
+    if dtype == "float32" or x.shape[-1] < MIN_BF16_INPUTS:
+        return x @ kernel
+    if dtype == "bfloat16":
+        return _matmul_bf16(x, kernel)
+    raise ValueError(f"matmul dtype must be 'float32' or 'bfloat16', got {dtype!r}")
 
 
 class PooledMoments(NamedTuple):
@@ -43,7 +89,7 @@ class PooledMoments(NamedTuple):
 
 
 def pooled_dense(x: jax.Array, kernel: jax.Array, group_term: jax.Array | None = None,
-                 chunk_rows: int = 4096) -> PooledMoments:
+                 chunk_rows: int = 4096, dtype: str = "float32") -> PooledMoments:
     """Max/min over the points and batch moments of ``y = x @ kernel (+ group_term)``, chunked.
 
     ``y`` (the widest activation of both networks, e.g. 18 clouds x 512 clusters x 64 points x
@@ -59,6 +105,7 @@ def pooled_dense(x: jax.Array, kernel: jax.Array, group_term: jax.Array | None =
         ``pooled @ W[64:]`` half of the concat layer).
       chunk_rows: rows (points) per scan step, rounded down to whole groups (no effect on the
         result).
+      dtype: operand type of the product (:func:`matmul`).
 
     Returns:
       PooledMoments with max/min (..., C_out) and mean/meansq (C_out,).
@@ -83,7 +130,8 @@ def pooled_dense(x: jax.Array, kernel: jax.Array, group_term: jax.Array | None =
 
     @jax.checkpoint
     def chunk(xc, tc, wc):
-        y = (xc.reshape(per * p, c_in) @ kernel).reshape(per, p, c_out) + tc[:, None, :]
+        y = matmul(xc.reshape(per * p, c_in), kernel, dtype).reshape(per, p, c_out)
+        y = y + tc[:, None, :]
         s1 = jnp.einsum("g,gc->c", wc, jnp.sum(y, axis=1))
         s2 = jnp.einsum("g,gc->c", wc, jnp.sum(y * y, axis=1))
         return jnp.max(y, axis=1), jnp.min(y, axis=1), s1, s2
@@ -152,24 +200,20 @@ class BatchNorm(nn.Module):
         return nn.relu(y) if relu else y
 
 
-def _dense2d(layer: nn.Module, x: jax.Array) -> jax.Array:
-    """Apply a Dense layer to the (rows, channels) view of ``x (..., C)``.
+def _matmul2d(x: jax.Array, kernel: jax.Array, dtype: str = "float32") -> jax.Array:
+    """``x (..., C_in) @ kernel (C_in, C_out)`` on the (rows, channels) view.
 
     XLA:CPU differentiates a 2-D matmul with two plain GEMMs; on (..., P, C) inputs the weight
     gradient contracts several axes and was measured 2x slower.
     """
-    lead = x.shape[:-1]
-    return layer(x.reshape(-1, x.shape[-1])).reshape(lead + (-1,))
-
-
-def _matmul2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    """``x (..., C_in) @ kernel (C_in, C_out)`` on the (rows, channels) view (see ``_dense2d``)."""
-    return (x.reshape(-1, x.shape[-1]) @ kernel).reshape(x.shape[:-1] + (kernel.shape[-1],))
+    y = matmul(x.reshape(-1, x.shape[-1]), kernel, dtype)
+    return y.reshape(x.shape[:-1] + (kernel.shape[-1],))
 
 
 class DenseKernel(nn.Module):
-    """The ``kernel`` of a bias-free Dense layer, for layers computed by :func:`pooled_dense`
-    (same name, shape and initialiser as ``nn.Dense(features, use_bias=False)``)."""
+    """The ``kernel`` of a bias-free Dense layer, whose product is computed by :func:`matmul`
+    or :func:`pooled_dense` (same name, shape and initialiser as
+    ``nn.Dense(features, use_bias=False)``)."""
 
     features: int
 
@@ -185,6 +229,9 @@ class SharedMLP(nn.Module):
       widths: output channels of each layer.
       final_relu: apply ReLU after the last layer (the original's ``final_relu=False`` drops it).
       bn_decay, bn_epsilon: BatchNorm settings.
+      pool: max-pool the last layer's output over axis -2.
+      chunk_rows: rows per step of a pooled last layer in training (:func:`pooled_dense`).
+      matmul_dtype: operand type of the products (:func:`matmul`).
     """
 
     widths: Sequence[int]
@@ -193,6 +240,7 @@ class SharedMLP(nn.Module):
     bn_epsilon: float = 1e-3
     pool: bool = False
     chunk_rows: int = 4096
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
@@ -205,14 +253,14 @@ class SharedMLP(nn.Module):
             last = i + 1 == n
             bn = BatchNorm(self.bn_decay, self.bn_epsilon, name=f"bn_{i}")
             relu = self.final_relu or not last
+            kernel = DenseKernel(w, name=f"dense_{i}")(x.shape[-1])
             if self.pool and last:
-                kernel = DenseKernel(w, name=f"dense_{i}")(x.shape[-1])
                 if train:
                     return bn(None, train, relu=relu,
-                              pooled=pooled_dense(x, kernel, chunk_rows=self.chunk_rows))
-                return bn(_matmul2d(x, kernel), train, relu=relu, pool=True)
-            x = _dense2d(nn.Dense(w, use_bias=False, kernel_init=_INIT, name=f"dense_{i}"), x)
-            x = bn(x, train, relu=relu)
+                              pooled=pooled_dense(x, kernel, chunk_rows=self.chunk_rows,
+                                                  dtype=self.matmul_dtype))
+                return bn(_matmul2d(x, kernel, self.matmul_dtype), train, relu=relu, pool=True)
+            x = bn(_matmul2d(x, kernel, self.matmul_dtype), train, relu=relu)
         return x
 
 
@@ -230,8 +278,9 @@ class Detector(nn.Module):
         """grouped: (..., M, nsample, 3). Returns attention (..., M) >= 0, orientation (..., M)."""
         cfg = self.config
         bn = dict(bn_decay=cfg.bn_decay, bn_epsilon=cfg.bn_epsilon)
+        # per-point layers in cfg.matmul_dtype; the per-cluster head stays float32
         h = SharedMLP(cfg.detector_mlp, pool=True, chunk_rows=cfg.pool_chunk_rows,
-                      name="point_mlp", **bn)(grouped, train)
+                      matmul_dtype=cfg.matmul_dtype, name="point_mlp", **bn)(grouped, train)
         h = SharedMLP(cfg.detector_head, name="head_mlp", **bn)(h, train)
         att = nn.softplus(nn.Dense(1, kernel_init=_INIT, name="attention")(h))[..., 0]
         v = nn.Dense(2, kernel_init=_INIT, name="orientation")(h)
@@ -254,7 +303,8 @@ class Descriptor(nn.Module):
         """grouped: (..., M, nsample, 3) canonical clusters. Returns (..., M, d) unit vectors."""
         cfg = self.config
         bn = dict(bn_decay=cfg.bn_decay, bn_epsilon=cfg.bn_epsilon)
-        h = SharedMLP(cfg.descriptor_mlp, name="point_mlp", **bn)(grouped, train)
+        h = SharedMLP(cfg.descriptor_mlp, matmul_dtype=cfg.matmul_dtype, name="point_mlp",
+                      **bn)(grouped, train)
         pooled = jnp.max(h, axis=-2, keepdims=True)
         c = h.shape[-1]
         mid = cfg.descriptor_mid if cfg.descriptor_dim <= 64 else max(cfg.descriptor_mid, 256)
@@ -264,9 +314,10 @@ class Descriptor(nn.Module):
         mid_bn = BatchNorm(cfg.bn_decay, cfg.bn_epsilon, name="mid_bn")
         if train:
             h = mid_bn(None, train, pooled=pooled_dense(h, kernel[:c], group_term[..., 0, :],
-                                                        cfg.pool_chunk_rows))
+                                                        cfg.pool_chunk_rows, cfg.matmul_dtype))
         else:
-            h = mid_bn(_matmul2d(h, kernel[:c]) + group_term, train, pool=True)
+            h = mid_bn(_matmul2d(h, kernel[:c], cfg.matmul_dtype) + group_term, train,
+                       pool=True)
         f = SharedMLP((cfg.descriptor_dim,), final_relu=False, name="out_mlp", **bn)(h, train)
         return f * jax.lax.rsqrt(jnp.maximum(jnp.sum(f * f, axis=-1, keepdims=True), 1e-12))
 

@@ -373,12 +373,13 @@ def load_model(checkpoint: str | os.PathLike | None = None) -> tuple[Any, FeatNe
 
 
 def inference_config(config: FeatNetConfig, nms_radius: float | None = None,
-                     beta: float | None = None, max_keypoints: int | None = None) -> FeatNetConfig:
+                     beta: float | None = None, max_keypoints: int | None = None,
+                     matmul_dtype: str | None = None) -> FeatNetConfig:
     """``config`` with the given inference settings replaced (None keeps the config's value)."""
     from featnet_jax.errors import UserError
 
-    kw = {k: v for k, v in dict(nms_radius=nms_radius, beta=beta,
-                                 max_keypoints=max_keypoints).items() if v is not None}
+    kw = {k: v for k, v in dict(nms_radius=nms_radius, beta=beta, max_keypoints=max_keypoints,
+                                 matmul_dtype=matmul_dtype).items() if v is not None}
     if kw.get("nms_radius", 1.0) <= 0 or kw.get("beta", 0.0) < 0 or kw.get("max_keypoints", 3) < 3:
         raise UserError(f"invalid inference settings {kw}: need nms_radius > 0, beta >= 0, "
                         "max_keypoints >= 3")
