@@ -1,9 +1,11 @@
 """Benchmark: the paper-configuration train step (B = 6 triplets, 4,096 points, K = 512, ns 64).
 
     python benchmarks/train_step.py [--mode full|pretrain] [--loss weak|pose|weak+pose] [--runs 5]
+                                    [--dtypes float32,bfloat16]
 
 Prints a readable report, then one JSON line (median_s, compile_s, gflops, gflops_per_s,
-matmul_peak_gflops, load1, ...). FLOPs: XLA's cost analysis of the compiled step when available,
+matmul_peak_gflops, load1, ...; the bfloat16 mixed-precision step's figures with a ``bf16_``
+prefix, timed in the same run). FLOPs: XLA's cost analysis of the compiled step when available,
 and the analytic count of the networks' matrix products (forward + 2x backward) beside it.
 """
 from __future__ import annotations
@@ -13,6 +15,7 @@ import os
 import sys
 import time
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
@@ -63,26 +66,11 @@ def synthetic_batch(rng: np.random.Generator, b: int, n: int) -> dict[str, np.nd
             "has_pose": np.ones(b, bool)}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--mode", default="full", choices=["full", "pretrain"])
-    ap.add_argument("--loss", default="weak", choices=["weak", "pose", "weak+pose"])
-    ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--batch", type=int, default=6)
-    ap.add_argument("--points", type=int, default=4096)
-    args = ap.parse_args()
-
-    cfg = FeatNetConfig()
-    load_before = machine_load()
-    peak = matmul_peak_gflops()
-    # the step's widest layer as one product: detector 128 -> 256 on every point of 3B clouds
-    rows = 3 * args.batch * cfg.num_clusters * cfg.nsample
-    layer_rate = gemm_gflops(rows, cfg.detector_mlp[-2], cfg.detector_mlp[-1])
+def time_step(cfg: FeatNetConfig, mode: str, loss: str, batch, runs: int) -> dict:
+    """Compile and time one train step of ``cfg``: compile_s, XLA's FLOP count, median etc."""
     state = create_train_state(jax.random.PRNGKey(0), cfg, optax.adam(1e-5))
-    batch = synthetic_batch(np.random.default_rng(0), args.batch, args.points)
-    step = make_train_step(cfg, args.mode, args.loss)
+    step = make_train_step(cfg, mode, loss)
     key = jax.random.PRNGKey(1)
-
     t0 = time.perf_counter()
     compiled = step.lower(state, batch, key).compile()
     compile_s = time.perf_counter() - t0
@@ -93,8 +81,6 @@ def main() -> None:
         xla_gflop = float(ca.get("flops", float("nan"))) / 1e9
     except Exception:  # cost analysis is best effort
         pass
-    gflop = analytic_gflop(cfg, 3 * args.batch, args.mode)
-
     holder = {"state": state}
 
     def run():
@@ -102,34 +88,70 @@ def main() -> None:
         return m["loss"]
 
     cpu0 = time.process_time()
-    t = time_fn(run, runs=args.runs)
-    cpu_per_step = (time.process_time() - cpu0) / (args.runs + 1)  # process CPU seconds a step
+    t = time_fn(run, runs=runs)
+    cpu_per_step = (time.process_time() - cpu0) / (runs + 1)  # process CPU seconds a step
+    return dict(t, compile_s=compile_s, xla_gflop=xla_gflop, cpu_s_per_step=cpu_per_step)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--mode", default="full", choices=["full", "pretrain"])
+    ap.add_argument("--loss", default="weak", choices=["weak", "pose", "weak+pose"])
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--batch", type=int, default=6)
+    ap.add_argument("--points", type=int, default=4096)
+    ap.add_argument("--dtypes", default="float32,bfloat16",
+                    help="comma-separated matmul_dtype values to time, side by side")
+    args = ap.parse_args()
+    dtypes = [d for d in args.dtypes.split(",") if d]
+
+    cfg = FeatNetConfig()
+    load_before = machine_load()
+    peak = matmul_peak_gflops()
+    # the step's widest layer as one product: detector 128 -> 256 on every point of 3B clouds
+    rows = 3 * args.batch * cfg.num_clusters * cfg.nsample
+    layer_rate = gemm_gflops(rows, cfg.detector_mlp[-2], cfg.detector_mlp[-1])
+    batch = synthetic_batch(np.random.default_rng(0), args.batch, args.points)
+    gflop = analytic_gflop(cfg, 3 * args.batch, args.mode)
+    res = {dt: time_step(cfg.replace(matmul_dtype=dt), args.mode, args.loss, batch, args.runs)
+           for dt in dtypes}
     load_after = machine_load()
     figures = {
         "benchmark": "train_step", "mode": args.mode, "loss": args.loss,
         "batch_triplets": args.batch, "points": args.points, "num_clusters": cfg.num_clusters,
-        "nsample": cfg.nsample, "median_s": t["median_s"], "min_s": t["min_s"],
-        "max_s": t["max_s"], "runs": t["runs"], "compile_s": compile_s,
-        "cpu_s_per_step": cpu_per_step,
-        "gflops": gflop, "xla_cost_gflops": xla_gflop,
-        "gflops_per_s": gflop / t["median_s"], "matmul_peak_gflops": peak,
+        "nsample": cfg.nsample, "gflops": gflop, "matmul_peak_gflops": peak,
         "layer_gemm_gflops": layer_rate, "floor_at_layer_rate_s": gflop / layer_rate,
         "load1_before": load_before["load1"], "load1_after": load_after["load1"],
         "cpus": load_before["cpus"], "target_s": 1.2,
     }
+    for dt, r in res.items():
+        pre = "" if dt == "float32" else "bf16_"
+        figures.update({pre + "median_s": r["median_s"], pre + "min_s": r["min_s"],
+                        pre + "max_s": r["max_s"], pre + "runs": r["runs"],
+                        pre + "compile_s": r["compile_s"],
+                        pre + "cpu_s_per_step": r["cpu_s_per_step"],
+                        pre + "xla_cost_gflops": r["xla_gflop"],
+                        pre + "gflops_per_s": gflop / r["median_s"]})
+    if "float32" in res and "bfloat16" in res:
+        figures["bf16_over_f32"] = res["bfloat16"]["median_s"] / res["float32"]["median_s"]
     print(f"train step ({args.mode}, loss {args.loss}), B={args.batch} triplets x "
           f"{args.points} points, K={cfg.num_clusters}, nsample={cfg.nsample}")
-    print(f"  compile          {compile_s:8.2f} s")
-    print(f"  median of {t['runs']}      {t['median_s']:8.3f} s   (min {t['min_s']:.3f}, "
-          f"max {t['max_s']:.3f}; target <= 1.2 s)")
-    print(f"  CPU time a step  {cpu_per_step:8.3f} s   (all threads; less sensitive to load)")
-    print(f"  matmul FLOPs     {gflop:8.1f} GFLOP (paper layers, fwd+bwd); XLA cost analysis "
-          f"{xla_gflop:.1f} GFLOP")
-    print(f"  achieved         {gflop / t['median_s']:8.1f} GFLOP/s  vs float32 matmul peak "
-          f"{peak:.1f} GFLOP/s")
-    print(f"  widest layer     {layer_rate:8.1f} GFLOP/s as one ({rows} x "
-          f"{cfg.detector_mlp[-2]}) @ ({cfg.detector_mlp[-2]} x {cfg.detector_mlp[-1]}) product "
-          f"-> {gflop / layer_rate:.2f} s for the step's FLOPs at that rate")
+    print(f"  matmul FLOPs     {gflop:8.1f} GFLOP (paper layers, fwd+bwd)")
+    for dt, r in res.items():
+        print(f"  matmul_dtype={dt}")
+        print(f"    compile          {r['compile_s']:8.2f} s")
+        print(f"    median of {r['runs']}      {r['median_s']:8.3f} s   (min {r['min_s']:.3f}, "
+              f"max {r['max_s']:.3f}; target <= 1.2 s)")
+        print(f"    CPU time a step  {r['cpu_s_per_step']:8.3f} s   (all threads; less sensitive "
+              f"to load)")
+        print(f"    achieved         {gflop / r['median_s']:8.1f} GFLOP/s; XLA cost analysis "
+              f"{r['xla_gflop']:.1f} GFLOP")
+    if "bf16_over_f32" in figures:
+        print(f"  bfloat16 / float32 time {figures['bf16_over_f32']:8.2f}")
+    print(f"  float32 matmul peak {peak:.1f} GFLOP/s; widest layer {layer_rate:.1f} GFLOP/s as "
+          f"one ({rows} x {cfg.detector_mlp[-2]}) @ ({cfg.detector_mlp[-2]} x "
+          f"{cfg.detector_mlp[-1]}) product -> {gflop / layer_rate:.2f} s for the step's FLOPs "
+          f"at that rate")
     print(f"  load average     {load_before['load1']:.2f} -> {load_after['load1']:.2f} on "
           f"{load_before['cpus']} CPUs (other processes distort timings)")
     print_json(figures)
