@@ -11,6 +11,46 @@ import jax
 import jax.numpy as jnp
 
 
+def first_true(mask: jax.Array, k: int, piece: int = 64) -> tuple[jax.Array, jax.Array]:
+    """Positions of the first ``k`` True entries of each row of ``mask (..., L)``.
+
+    Args:
+      mask: (..., L) bool.
+      k: how many positions per row (static).
+      piece: entries per piece (static, <= 256; no effect on the result).
+
+    Returns:
+      positions (..., k) int32, ascending, ``L`` where a row has fewer than ``k`` True entries;
+      totals (...,) int32, the number of True entries of each row. The same as
+    ``searchsorted(cumsum(mask), arange(1, k + 1), side="left")``, which XLA:CPU runs slowly
+    (a cumulative sum over a long axis, then a scalar binary search per target: 0.21 s against
+    0.07 s for this on (16,384 x 1,280) rows). Here, with the row cut into pieces of ``piece``
+    entries: the running count inside each piece is one small matrix product with an
+    upper-triangular matrix of ones (bfloat16 0/1 operands, float32 accumulation: exact integers
+    <= 256); target ``j`` lies in the piece whose cumulative total first exceeds ``j``, and its
+    position there is the number of entries of that piece whose count is <= ``j`` minus the
+    pieces before.
+    """
+    if not 1 <= piece <= 256:
+        raise ValueError(f"first_true: piece must be in [1, 256], got {piece}")
+    *lead, n = mask.shape
+    p = -(-n // piece)
+    if p * piece != n:   # pad with False entries, which are never selected
+        mask = jnp.pad(mask, [(0, 0)] * len(lead) + [(0, p * piece - n)])
+    x = mask.astype(jnp.bfloat16).reshape(*lead, p, piece)
+    upper = jnp.triu(jnp.ones((piece, piece), jnp.bfloat16))
+    local = jnp.dot(x, upper, preferred_element_type=jnp.float32).astype(jnp.int32)  # (.., p, piece)
+    tot = local[..., -1]
+    cum = jnp.cumsum(tot, axis=-1)                                 # inclusive, (..., p)
+    j = jnp.arange(k, dtype=jnp.int32)
+    kj = jnp.sum(cum[..., None, :] <= j[:, None], axis=-1, dtype=jnp.int32)   # (..., k)
+    kc = jnp.minimum(kj, p - 1)
+    before = jnp.take_along_axis(cum - tot, kc, axis=-1)
+    rows = jnp.take_along_axis(local, kc[..., None], axis=-2)     # (..., k, piece)
+    inside = jnp.sum(rows <= (j - before)[..., None], axis=-1, dtype=jnp.int32)
+    return jnp.where(kj >= p, n, kc * piece + inside), cum[..., -1]
+
+
 def _ball_query_chunk(xyz_t, cx, cy, cz, r2, nsample):
     """Deterministic ball query for a chunk of C centres.
 
@@ -21,12 +61,8 @@ def _ball_query_chunk(xyz_t, cx, cy, cz, r2, nsample):
     x, y, z = xyz_t[0], xyz_t[1], xyz_t[2]
     d2 = ((x[None, :] - cx[:, None]) ** 2 + (y[None, :] - cy[:, None]) ** 2
           + (z[None, :] - cz[:, None]) ** 2)
-    inside = d2 <= r2                                      # (C, N)
-    csum = jnp.cumsum(inside.astype(jnp.int32), axis=1)   # (C, N), non-decreasing
-    total = csum[:, -1]
-    targets = jnp.arange(1, nsample + 1, dtype=jnp.int32)  # slot s wants the (s+1)-th inside point
-    idx = jax.vmap(lambda row: jnp.searchsorted(row, targets, side="left"))(csum)
-    idx = idx.astype(jnp.int32)
+    idx, total = first_true(d2 <= r2, nsample)            # (C, nsample), (C,)
+    idx = jnp.minimum(idx, x.shape[0] - 1)                 # slots past the count are replaced
     count = jnp.minimum(total, nsample).astype(jnp.int32)
     slot = jnp.arange(nsample, dtype=jnp.int32)[None, :]
     idx = jnp.where(slot < count[:, None], idx, idx[:, :1])  # pad with the first found

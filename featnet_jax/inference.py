@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.errors import PointCloudError
 from featnet_jax.features import Features
-from featnet_jax.grouping import ball_query, group_points, rotate_z
+from featnet_jax.grouping import ball_query, first_true, group_points, rotate_z
 from featnet_jax.model import FeatNet, matmul
 from featnet_jax.orientation import cluster_angles
 
@@ -139,38 +139,6 @@ def nms(points: jax.Array, scores: jax.Array, radius: float, num_neighbors: int 
 # Ball query with spatial pruning (same result as grouping.ball_query)
 # ----------------------------------------------------------------------------------------------
 
-def _first_true(mask: jax.Array, k: int, piece: int = 64) -> tuple[jax.Array, jax.Array]:
-    """Positions of the first ``k`` True entries of each row of ``mask (..., L)``.
-
-    Returns (positions (..., k) int32, ascending, ``L`` where a row has fewer than ``k``;
-    totals (..., ) int32, the number of True entries). The same as
-    ``searchsorted(cumsum(mask), arange(1, k + 1), side="left")``, which XLA:CPU runs slowly
-    (a cumulative sum over a long axis, then a scalar binary search per target: 0.21 s against
-    0.07 s for this on (16,384 x 1,280) rows). Here, with the row cut into pieces of ``piece``
-    entries: the running count inside each piece is one small matrix product with an
-    upper-triangular matrix of ones (bfloat16 0/1 operands, float32 accumulation: exact integers
-    <= 256); target ``j`` lies in the piece whose cumulative total first exceeds ``j``, and its
-    position there is the number of entries of that piece whose count is <= ``j`` minus the
-    pieces before.
-    """
-    *lead, n = mask.shape
-    if n % piece or piece > 256:
-        piece = n if n <= 256 else math.gcd(n, 256)
-    p = n // piece
-    x = mask.astype(jnp.bfloat16).reshape(*lead, p, piece)
-    upper = jnp.triu(jnp.ones((piece, piece), jnp.bfloat16))
-    local = jnp.dot(x, upper, preferred_element_type=jnp.float32).astype(jnp.int32)  # (.., p, piece)
-    tot = local[..., -1]
-    cum = jnp.cumsum(tot, axis=-1)                                 # inclusive, (..., p)
-    j = jnp.arange(k, dtype=jnp.int32)
-    kj = jnp.sum(cum[..., None, :] <= j[:, None], axis=-1, dtype=jnp.int32)   # (..., k)
-    kc = jnp.minimum(kj, p - 1)
-    before = jnp.take_along_axis(cum - tot, kc, axis=-1)
-    rows = jnp.take_along_axis(local, kc[..., None], axis=-2)     # (..., k, piece)
-    inside = jnp.sum(rows <= (j - before)[..., None], axis=-1, dtype=jnp.int32)
-    return jnp.where(kj >= p, n, kc * piece + inside), cum[..., -1]
-
-
 _XBITS = 24          # x quantisation of the sort key: row * 2**25 + x_q, x_q < 2**24 + 1
 
 
@@ -256,7 +224,7 @@ def _ball_query_pruned(points, centres, radius, nsample, capacity, block_size, m
         d2 = ((c[:, :, None, 0] - p[:, None, :, 0]) ** 2
               + (c[:, :, None, 1] - p[:, None, :, 1]) ** 2
               + (c[:, :, None, 2] - p[:, None, :, 2]) ** 2)    # (G, b, cap)
-        slot, total = _first_true(d2 <= r2, nsample)
+        slot, total = first_true(d2 <= r2, nsample)
         cnt = jnp.minimum(total, nsample)
         idx = jnp.take_along_axis(cnd[:, None, :], jnp.minimum(slot, cap - 1), axis=-1)
         j = jnp.arange(nsample, dtype=jnp.int32)

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from featnet_jax.grouping import ball_query, group_points, rotate_z
+from featnet_jax.grouping import ball_query, first_true, group_points, rotate_z
 
 
 def ball_query_reference(points, centres, radius, nsample):
@@ -115,3 +115,23 @@ def test_ball_query_memory_bounded():
                          check=True, timeout=300)
     peak_kib = int(out.stdout.strip().splitlines()[-1])
     assert peak_kib < 2 * 1024 * 1024, f"peak RSS {peak_kib / 1024:.0f} MiB"
+
+
+@pytest.mark.parametrize("shape, k, density", [
+    ((3, 4, 256), 64, 0.1),     # pieces of 64; some rows with fewer than k
+    ((7, 1280), 64, 0.3),       # the ball query's capacity
+    ((5, 100), 16, 0.5),        # length not a multiple of the piece
+    ((6, 192), 200, 0.9),       # k > L
+])
+def test_first_true_matches_numpy(shape, k, density):
+    m = np.array(jax.random.bernoulli(jax.random.PRNGKey(sum(shape)), density, shape))
+    m[0] = True                                                    # a full row
+    m.reshape(-1, shape[-1])[-1] = False                           # an empty row
+    pos, tot = jax.jit(first_true, static_argnums=1)(jnp.asarray(m), k)
+    flat = m.reshape(-1, shape[-1])
+    ref = np.full((flat.shape[0], k), shape[-1])
+    for i, row in enumerate(flat):
+        hits = np.flatnonzero(row)[:k]
+        ref[i, :len(hits)] = hits
+    np.testing.assert_array_equal(np.asarray(pos).reshape(-1, k), ref)
+    np.testing.assert_array_equal(tot, m.sum(-1))

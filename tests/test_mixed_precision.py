@@ -1,6 +1,5 @@
 """``matmul_dtype="bfloat16"``: the mixed-precision product against a NumPy reference, its
-gradient, jit/vmap, and the networks, inference and a train step in that mode; the ball query's
-matmul-based first-k selection (``inference._first_true``) against NumPy."""
+gradient, jit/vmap, and the networks, inference and a train step in that mode."""
 import jax
 import jax.numpy as jnp
 import ml_dtypes
@@ -9,7 +8,7 @@ import optax
 import pytest
 
 from featnet_jax.config import FeatNetConfig
-from featnet_jax.inference import _first_true, detect_and_describe
+from featnet_jax.inference import detect_and_describe
 from featnet_jax.model import MIN_BF16_INPUTS, FeatNet, matmul
 from featnet_jax.training import create_train_state, make_train_step
 
@@ -63,26 +62,6 @@ def test_bf16_matmul_under_vmap_and_few_inputs_stay_float32():
 def test_config_rejects_unknown_dtype():
     with pytest.raises(ValueError, match="matmul_dtype"):
         FeatNetConfig(matmul_dtype="float16")
-
-
-@pytest.mark.parametrize("shape, k, density", [
-    ((3, 4, 256), 64, 0.1),     # pieces of 64; some rows with fewer than k
-    ((7, 1280), 64, 0.3),       # the ball query's capacity
-    ((5, 100), 16, 0.5),        # length not a multiple of the piece
-    ((6, 192), 200, 0.9),       # k > L
-])
-def test_first_true_matches_numpy(shape, k, density):
-    m = np.array(jax.random.bernoulli(jax.random.PRNGKey(sum(shape)), density, shape))
-    m[0] = True                                                    # a full row
-    m.reshape(-1, shape[-1])[-1] = False                           # an empty row
-    pos, tot = jax.jit(_first_true, static_argnums=1)(jnp.asarray(m), k)
-    flat = m.reshape(-1, shape[-1])
-    ref = np.full((flat.shape[0], k), shape[-1])
-    for i, row in enumerate(flat):
-        hits = np.flatnonzero(row)[:k]
-        ref[i, :len(hits)] = hits
-    np.testing.assert_array_equal(np.asarray(pos).reshape(-1, k), ref)
-    np.testing.assert_array_equal(tot, m.sum(-1))
 
 
 CFG = FeatNetConfig(nsample=32)
