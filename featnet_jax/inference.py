@@ -21,7 +21,6 @@ Implementation notes (no effect on the function computed, up to float rounding):
 from __future__ import annotations
 
 import functools
-import math
 
 import jax
 import jax.numpy as jnp
