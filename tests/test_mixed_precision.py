@@ -123,3 +123,15 @@ def test_train_step_bf16_runs_and_tracks_float32():
     # the first step's loss is the same function up to rounding
     assert abs(out["bfloat16"][0] - out["float32"][0]) < 0.05 * out["float32"][0]
     assert np.mean(out["bfloat16"][-3:]) < np.mean(out["bfloat16"][:2])
+
+
+def test_inference_config_sets_the_dtype_and_keeps_the_rest():
+    from featnet_jax.errors import UserError
+    from featnet_jax.evaluation.protocol import inference_config
+
+    base = FeatNetConfig(nms_radius=0.3)
+    c = inference_config(base, matmul_dtype="bfloat16")
+    assert c.matmul_dtype == "bfloat16" and c.nms_radius == 0.3
+    assert inference_config(base).matmul_dtype == "float32"       # None keeps the config's
+    with pytest.raises(UserError, match="max_keypoints"):
+        inference_config(base, max_keypoints=1, matmul_dtype="bfloat16")
