@@ -114,12 +114,12 @@ def pooled_dense(x: jax.Array, kernel: jax.Array, group_term: jax.Array | None =
     c_out = kernel.shape[-1]
     g = math.prod(lead)
     xg = x.reshape(g, p, c_in)
-    tg = (jnp.zeros((g, c_out), x.dtype) if group_term is None
+    tg = (jnp.zeros((g, c_out), jnp.float32) if group_term is None
           else group_term.reshape(g, c_out))
     per = max(1, min(g, chunk_rows // max(p, 1)))
     n_chunks = -(-g // per)
     pad = n_chunks * per - g
-    w = jnp.ones((g,), x.dtype)
+    w = jnp.ones((g,), jnp.float32)
     if pad:  # padded groups are zero-weighted in the moments and cut from the pools
         xg = jnp.pad(xg, ((0, pad), (0, 0), (0, 0)))
         tg = jnp.pad(tg, ((0, pad), (0, 0)))
@@ -140,7 +140,7 @@ def pooled_dense(x: jax.Array, kernel: jax.Array, group_term: jax.Array | None =
         mx, mn, s1, s2 = chunk(*inp)
         return (carry[0] + s1, carry[1] + s2), (mx, mn)
 
-    zero = jnp.zeros((c_out,), x.dtype)
+    zero = jnp.zeros((c_out,), jnp.float32)
     (s1, s2), (mx, mn) = jax.lax.scan(body, (zero, zero), (xs, ts, ws))
     rows = g * p
     mx = mx.reshape(n_chunks * per, c_out)[:g].reshape(lead + (c_out,))
