@@ -14,6 +14,15 @@ import jax.numpy as jnp
 def first_true(mask: jax.Array, k: int, piece: int = 64) -> tuple[jax.Array, jax.Array]:
     """Positions of the first ``k`` True entries of each row of ``mask (..., L)``.
 
+    The same as ``searchsorted(cumsum(mask), arange(1, k + 1), side="left")``, which XLA:CPU runs
+    slowly (a cumulative sum over a long axis, then a scalar binary search per target: 0.21 s
+    against 0.07 s for this on (16,384 x 1,280) rows). Here the row is cut into pieces of
+    ``piece`` entries: the running count inside each piece is one small matrix product with an
+    upper-triangular matrix of ones (bfloat16 0/1 operands, float32 accumulation: exact integers
+    <= 256); target ``j`` (0-based) lies in the first piece whose cumulative total exceeds ``j``,
+    and its offset there is the number of that piece's entries whose running count is <=
+    ``j - (True entries of the pieces before)``.
+
     Args:
       mask: (..., L) bool.
       k: how many positions per row (static).
@@ -21,15 +30,7 @@ def first_true(mask: jax.Array, k: int, piece: int = 64) -> tuple[jax.Array, jax
 
     Returns:
       positions (..., k) int32, ascending, ``L`` where a row has fewer than ``k`` True entries;
-      totals (...,) int32, the number of True entries of each row. The same as
-    ``searchsorted(cumsum(mask), arange(1, k + 1), side="left")``, which XLA:CPU runs slowly
-    (a cumulative sum over a long axis, then a scalar binary search per target: 0.21 s against
-    0.07 s for this on (16,384 x 1,280) rows). Here, with the row cut into pieces of ``piece``
-    entries: the running count inside each piece is one small matrix product with an
-    upper-triangular matrix of ones (bfloat16 0/1 operands, float32 accumulation: exact integers
-    <= 256); target ``j`` lies in the piece whose cumulative total first exceeds ``j``, and its
-    position there is the number of entries of that piece whose count is <= ``j`` minus the
-    pieces before.
+      totals (...,) int32, the number of True entries of each row.
     """
     if not 1 <= piece <= 256:
         raise ValueError(f"first_true: piece must be in [1, 256], got {piece}")
