@@ -36,5 +36,6 @@ def define_model_flags() -> None:
     flags.DEFINE_integer("max_keypoints", None, "Keypoints kept per cloud, M (default 1024).")
     flags.DEFINE_enum("matmul_dtype", None, ["float32", "bfloat16"],
                       "Operand type of the networks' per-point matrix products (default from the "
-                      "weights' config: float32). bfloat16: mixed precision, ~1.5x faster "
-                      "detect_and_describe on CPUs with AVX512-BF16/AMX, slower without them.")
+                      "weights' config: float32). bfloat16: mixed precision, detect_and_describe "
+                      "~1.8x faster on CPUs with AVX512-BF16/AMX (BUILD_NOTES.md), slower "
+                      "without them.")

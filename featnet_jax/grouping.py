@@ -62,8 +62,7 @@ def _ball_query_chunk(xyz_t, cx, cy, cz, r2, nsample):
     x, y, z = xyz_t[0], xyz_t[1], xyz_t[2]
     d2 = ((x[None, :] - cx[:, None]) ** 2 + (y[None, :] - cy[:, None]) ** 2
           + (z[None, :] - cz[:, None]) ** 2)
-    idx, total = first_true(d2 <= r2, nsample)            # (C, nsample), (C,)
-    idx = jnp.minimum(idx, x.shape[0] - 1)                 # slots past the count are replaced
+    idx, total = first_true(d2 <= r2, nsample)            # (C, nsample), N past the count
     count = jnp.minimum(total, nsample).astype(jnp.int32)
     slot = jnp.arange(nsample, dtype=jnp.int32)[None, :]
     idx = jnp.where(slot < count[:, None], idx, idx[:, :1])  # pad with the first found

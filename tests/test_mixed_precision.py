@@ -135,3 +135,5 @@ def test_inference_config_sets_the_dtype_and_keeps_the_rest():
     assert inference_config(base).matmul_dtype == "float32"       # None keeps the config's
     with pytest.raises(UserError, match="max_keypoints"):
         inference_config(base, max_keypoints=1, matmul_dtype="bfloat16")
+    with pytest.raises(UserError, match="matmul_dtype must be one of"):
+        inference_config(base, matmul_dtype="float16")

@@ -383,7 +383,10 @@ def inference_config(config: FeatNetConfig, nms_radius: float | None = None,
     if kw.get("nms_radius", 1.0) <= 0 or kw.get("beta", 0.0) < 0 or kw.get("max_keypoints", 3) < 3:
         raise UserError(f"invalid inference settings {kw}: need nms_radius > 0, beta >= 0, "
                         "max_keypoints >= 3")
-    return config.replace(**kw)
+    try:
+        return config.replace(**kw)
+    except ValueError as e:   # FeatNetConfig's own checks (e.g. an unknown matmul_dtype)
+        raise UserError(f"invalid inference settings: {e}") from None
 
 
 def ransac_config(threshold: float = 1.0, max_iterations: int = 10_000) -> RansacConfig:
