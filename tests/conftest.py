@@ -8,10 +8,18 @@ import pytest
 from _cli import CACHE, random_variables
 
 
-@pytest.fixture(scope="module", autouse=True)
+@pytest.fixture(scope="session", autouse=True)
 def compilation_cache(tmp_path_factory):
-    CACHE.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ.get(
-        "JAX_COMPILATION_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "jax_cache")))
+    """One persistent JAX compilation cache per test worker, used by the tests' own process and
+    by the entry points they start (``CACHE`` in their environment): many tests build the same
+    jitted step again (a new ``jax.jit`` object, or a new optimiser in the state's static
+    fields), and a cache hit replaces a compile of up to ~10 s. Results do not depend on it."""
+    import jax
+
+    path = os.environ.get("JAX_COMPILATION_CACHE_DIR",
+                          str(tmp_path_factory.getbasetemp() / "jax_cache"))
+    CACHE.setdefault("JAX_COMPILATION_CACHE_DIR", path)
+    jax.config.update("jax_compilation_cache_dir", CACHE["JAX_COMPILATION_CACHE_DIR"])
 
 
 @pytest.fixture(scope="module")

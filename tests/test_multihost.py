@@ -17,10 +17,12 @@ from featnet_jax.checkpointing import restore_variables
 
 sys.path.insert(0, str(Path(__file__).parent))
 import _layouts  # noqa: E402
-from _cli import REPO  # noqa: E402
+from _cli import CACHE, REPO  # noqa: E402
 
-STEPS = ["--set=pretrain_steps=2", "--set=full_steps=4", "--set=checkpoint_every_steps=2",
-         "--set=eval_every_steps=2"]
+# the full phase only (a multi-host run of both phases differs in nothing but one more compile;
+# the phase hand-over is tested in one process, tests/test_train_loop.py): global steps 3..6
+STEPS = ["--phase=full", "--set=pretrain_steps=2", "--set=full_steps=4",
+         "--set=checkpoint_every_steps=2", "--set=eval_every_steps=2"]
 
 
 def _free_port() -> int:
@@ -35,8 +37,9 @@ def _cmd(data_dir, workdir, *extra):
 
 
 def _env(devices: int):
+    # CACHE: the test session's compilation cache (the restarted run reuses the first's compiles)
     return dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
-                JAX_PLATFORMS="cpu")
+                JAX_PLATFORMS="cpu", **CACHE)
 
 
 def _losses(workdir):
@@ -105,13 +108,13 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path):
             assert p.returncode == 0, out[-3000:]
         return outs
 
-    outs = two_processes("--stop_at_step=4")      # pretrain 2 + full 2, then "killed"
+    outs = two_processes("--stop_at_step=4")      # global step 4 = full step 2, then "killed"
     assert "devices: 2 x cpu" in outs[0]          # each process sees the global mesh
     outs = two_processes()                        # restarted: resumes full at step 2
     assert "resuming from step 2" in outs[0]
 
     one, two = _losses(tmp_path / "one"), _losses(tmp_path / "two")
-    assert [r[0] for r in two] == [r[0] for r in one] == [1, 2, 3, 4, 5, 6]
+    assert [r[0] for r in two] == [r[0] for r in one] == [3, 4, 5, 6]
     np.testing.assert_allclose([r[1] for r in two], [r[1] for r in one], rtol=1e-5)
     assert [r[2] for r in two] == [r[2] for r in one]
     v1, _ = restore_variables(tmp_path / "one", which="latest")
