@@ -1,24 +1,84 @@
 """Shared helpers of the command-line entry points."""
 from __future__ import annotations
 
+import hashlib
+import os
+import platform
 import sys
+import warnings
 from typing import Callable
 
-from absl import app
+from absl import app, flags
 
 from featnet_jax.errors import UserError
 
+flags.DEFINE_string(
+    "compilation_cache", None,
+    "Folder of JAX's persistent compilation cache, so that a later run skips compiling what an "
+    "earlier one compiled (register on the Oxford example pair: 16.8 s -> 8.4 s wall here). "
+    "Default: "
+    "$JAX_COMPILATION_CACHE_DIR, else ~/.cache/featnet_jax/xla-<jax version>-<CPU hash> "
+    "($XDG_CACHE_HOME honoured); 'none' turns it off.")
+
+
+def _cpu_fingerprint() -> str:
+    """Short hash of this CPU's model and instruction-set flags: cached executables of XLA:CPU
+    are compiled for the host's ISA, so machines sharing a home folder get separate caches."""
+    text = platform.machine() + platform.processor()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            text += "".join(sorted({ln for ln in fh if ln.startswith(("model name", "flags"))}))
+    except OSError:
+        pass
+    return hashlib.sha1(text.encode()).hexdigest()[:10]
+
+
+def default_compilation_cache() -> str:
+    """``$JAX_COMPILATION_CACHE_DIR``, else a per-JAX-version, per-CPU folder under the user's
+    cache folder."""
+    env = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if env:
+        return env
+    import jax
+
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "featnet_jax", f"xla-{jax.__version__}-{_cpu_fingerprint()}")
+
+
+def enable_compilation_cache(path: str | None) -> str | None:
+    """Point JAX's persistent compilation cache at ``path`` (None: the default; '' or 'none':
+    off). Returns the folder used, or None (off, or not writable: a warning, no error)."""
+    if path is None:
+        path = default_compilation_cache()
+    if not path or path.lower() == "none":
+        return None
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        warnings.warn(f"compilation cache disabled: cannot create {path}: {e}")
+        return None
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", path)
+    return path
+
 
 def run_main(main: Callable[[list[str]], int | None]) -> None:
-    """``absl.app.run`` that turns a :class:`UserError` into one line on stderr and exit code 2."""
+    """``absl.app.run`` that turns a :class:`UserError` into one line on stderr and exit code 2,
+    with the persistent compilation cache of ``--compilation_cache`` switched on first."""
 
     def wrapped(argv: list[str]) -> int | None:
         try:
+            enable_compilation_cache(flags.FLAGS.compilation_cache)
             return main(argv)
         except UserError as e:
             print(f"error: {e}", file=sys.stderr)
             sys.exit(2)
 
+    # the flags defined here (--compilation_cache, define_model_flags) are listed by --help
+    main_module = sys.argv[0]
+    for flag in flags.FLAGS.get_key_flags_for_module(__name__):
+        flags.FLAGS.register_key_flag_for_module(main_module, flag)
     app.run(wrapped)
 
 

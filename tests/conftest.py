@@ -19,6 +19,8 @@ def compilation_cache(tmp_path_factory):
     path = os.environ.get("JAX_COMPILATION_CACHE_DIR",
                           str(tmp_path_factory.getbasetemp() / "jax_cache"))
     CACHE.setdefault("JAX_COMPILATION_CACHE_DIR", path)
+    # every subprocess (entry points default to $JAX_COMPILATION_CACHE_DIR) uses it, not ~/.cache
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = CACHE["JAX_COMPILATION_CACHE_DIR"]
     jax.config.update("jax_compilation_cache_dir", CACHE["JAX_COMPILATION_CACHE_DIR"])
 
 

@@ -54,9 +54,12 @@ def test_register_files_outputs(checkpoint, clouds, tmp_path):
     assert viz.read_bytes()[:4] == b"\x89PNG"
 
 
-def test_register_demo(checkpoint):
-    r = run_cli("register", "--demo", f"--checkpoint={checkpoint}", "--num_points=2048", *SMALL)
+def test_register_demo(checkpoint, tmp_path):
+    cache = tmp_path / "xla_cache"
+    r = run_cli("register", "--demo", f"--checkpoint={checkpoint}", "--num_points=2048", *SMALL,
+                f"--compilation_cache={cache}")
     assert r.returncode in (0, 2), r.stderr
+    assert any(cache.iterdir()), "--compilation_cache: no compiled executable was stored"
     assert "error vs ground truth: RTE" in r.stdout
     if r.returncode == 2:   # random weights may fail; then the message says why
         assert "error:" in r.stderr and "Traceback" not in r.stderr
