@@ -32,7 +32,7 @@ from featnet_jax.grouping import ball_query, first_true, group_points, rotate_z
 from featnet_jax.model import FeatNet, matmul
 from featnet_jax.orientation import cluster_angles
 
-__all__ = ["nms", "detect_and_describe", "detect", "ball_query_pruned"]
+__all__ = ["nms", "detect_and_describe", "detect", "ball_query_pruned", "bucket_size"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -365,14 +365,49 @@ def _select(scores, keep, beta, m):
     return jnp.where(mask, order, 0), sel, mask
 
 
+def bucket_size(n: int, steps_per_octave: int = 8) -> int:
+    """The padded point count of an ``n``-point cloud: ``n`` rounded up to a multiple of
+    ``2**(floor(log2 n) - log2 steps_per_octave)``, so clouds of any size share a few compiled
+    shapes (8 a doubling) at most 12.5 % extra points; powers of two (e.g. 16,384) are kept."""
+    n = int(n)
+    step = 1 << max(0, n.bit_length() - 1 - (steps_per_octave.bit_length() - 1))
+    return -(-n // step) * step
+
+
+def _pad_copies(points, num_valid, radius):
+    """``points (Np, 3)`` whose rows from ``num_valid`` on are padding -> the same array with
+    each padding row replaced by a real point shifted along x beyond the cloud by more than
+    ``radius``: a translated copy that is never within ``radius`` of a real point (so it joins
+    no real ball and no real NMS neighbourhood) and keeps the ball query's blocks as dense as
+    the real ones. Returns (points, valid (Np,) bool)."""
+    n = points.shape[0]
+    i = jnp.arange(n, dtype=jnp.int32)
+    valid = i < num_valid
+    real = jnp.where(valid[:, None], points, points[:1])
+    lo, hi = jnp.min(real[:, 0]), jnp.max(real[:, 0])
+    shift = jnp.zeros((3,), jnp.float32).at[0].set(hi - lo + 2.0 * radius + 1.0)
+    copies = points[i % jnp.maximum(num_valid, 1)] + shift
+    return jnp.where(valid[:, None], points, copies), valid
+
+
 @functools.partial(jax.jit, static_argnames=("config",))
-def _detect_and_describe(variables, points, key, config: FeatNetConfig) -> Features:
+def _detect_and_describe(variables, points, key, config: FeatNetConfig,
+                         num_valid=None) -> Features:
     points = points.astype(jnp.float32)
+    valid = None
+    if num_valid is not None:   # rows from num_valid on are padding (detect_and_describe)
+        points, valid = _pad_copies(points, num_valid,
+                                    max(config.radius, config.nms_radius))
+        mean = jnp.sum(jnp.where(valid[:, None], points, 0.0), axis=0) / num_valid
+    else:
+        mean = jnp.mean(points, axis=0)
     # centre the cloud: (p - c) / r is unchanged, the first layer's A(p) - A(c) loses less
-    pc = points - jnp.mean(points, axis=0)
+    pc = points - mean
     idx, counts = ball_query_pruned(pc, pc, config.radius, config.nsample, key,
                                     chunk_size=config.chunk_size)
     attention, orientation = _detect_all(variables, pc, idx, config)
+    if valid is not None:
+        attention = jnp.where(valid, attention, -jnp.inf)
     keep = nms(pc, attention, config.nms_radius, config.nms_neighbors)
     kp, scores, mask = _select(attention, keep, config.beta, config.max_keypoints)
     local = group_points(pc, pc[kp], idx[kp], config.radius)
@@ -409,7 +444,7 @@ def _check_points(points, config: FeatNetConfig, what: str):
 
 
 def detect_and_describe(variables, points, key=None,
-                        config: FeatNetConfig = FeatNetConfig()) -> Features:
+                        config: FeatNetConfig = FeatNetConfig(), pad: bool = True) -> Features:
     """3DFeat-Net keypoints and descriptors of one point cloud (REFERENCE.md "Inference").
 
     Every point is a cluster centre for the detector (ball query of ``config.nsample`` points
@@ -423,7 +458,12 @@ def detect_and_describe(variables, points, key=None,
 
     The work is one jitted pure function (``config`` static); this wrapper only checks the input
     shape (and, for concrete arrays, finiteness), so it can be called inside ``jax.jit`` and
-    under ``jax.vmap`` for a batch of equal-size clouds.
+    under ``jax.vmap`` for a batch of equal-size clouds. A concrete cloud is padded to
+    :func:`bucket_size` points first (``pad``), so that clouds of different sizes reuse a few
+    compiled programs instead of compiling one each: the padding rows are translated copies of
+    real points far outside the cloud, excluded from every ball, NMS neighbourhood and keypoint,
+    so the result is the unpadded one (tested; with a ``key`` the random ball subsets are drawn
+    over the padded cloud). Traced inputs (under ``jit``/``vmap``) are not padded.
 
     Args:
       variables: ``{'params', 'batch_stats'}`` of :class:`featnet_jax.model.FeatNet`.
@@ -431,6 +471,7 @@ def detect_and_describe(variables, points, key=None,
         ``config.min_points``.
       key: optional PRNG key for the random ball subsets; results are deterministic for a key.
       config: :class:`FeatNetConfig` (hashable; a static argument).
+      pad: pad concrete clouds to :func:`bucket_size` points (no effect on the result).
 
     Returns:
       :class:`Features` with ``M = config.max_keypoints`` rows: keypoints (M, 3) (input points),
@@ -442,6 +483,10 @@ def detect_and_describe(variables, points, key=None,
       PointCloudError: wrong shape, too few points, or non-finite coordinates.
     """
     points = _check_points(points, config, "detect_and_describe")
+    n = points.shape[0]
+    if pad and not isinstance(points, jax.core.Tracer) and bucket_size(n) != n:
+        padded = jnp.pad(jnp.asarray(points, jnp.float32), ((0, bucket_size(n) - n), (0, 0)))
+        return _detect_and_describe(variables, padded, key, config, jnp.int32(n))
     return _detect_and_describe(variables, points, key, config)
 
 

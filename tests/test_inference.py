@@ -8,7 +8,8 @@ from scipy.spatial import cKDTree
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.errors import PointCloudError
 from featnet_jax.grouping import ball_query, group_points
-from featnet_jax.inference import ball_query_pruned, detect, detect_and_describe, nms
+from featnet_jax.inference import (_detect_and_describe, ball_query_pruned, bucket_size, detect,
+                                   detect_and_describe, nms)
 from featnet_jax.model import FeatNet
 
 # beta = 0.5 (paper 0.01) so that the attention threshold really removes points here
@@ -177,6 +178,37 @@ def test_fewer_keypoints_than_m(variables):
     np.testing.assert_array_equal(f.mask, np.arange(m) < nv)
     assert (np.asarray(f.keypoints)[nv:] == 0).all()
     assert (np.asarray(f.descriptors)[nv:] == 0).all()
+
+
+def test_bucket_size():
+    sizes = np.arange(1, 20000)
+    b = np.array([bucket_size(n) for n in sizes])
+    assert (b >= sizes).all() and (b <= np.ceil(sizes * 1.125)).all()
+    assert all(bucket_size(1 << k) == 1 << k for k in range(15))
+    for k in range(4, 14):   # 8 shapes a doubling: 2^k + j 2^(k-3), j < 8, and 2^(k+1)
+        assert set(b[(sizes >= 1 << k) & (sizes < 2 << k)]) == \
+            {(1 << k) + j * (1 << (k - 3)) for j in range(9)}
+
+
+@pytest.mark.parametrize("n, extent", [(1900, 10.0), (700, 3.0)])
+def test_padding_to_a_bucket_leaves_the_result(variables, n, extent):
+    """Padded to bucket_size (the default) = unpadded: same keypoints, descriptors, scores; and
+    clouds of different sizes in one bucket share one compiled program."""
+    p = _cloud(7, n, extent)
+    assert bucket_size(n) > n
+    a = detect_and_describe(variables, p, config=CFG, pad=False)
+    b = detect_and_describe(variables, p, config=CFG)
+    assert int(a.num_valid) == int(b.num_valid) > 0
+    np.testing.assert_array_equal(a.mask, b.mask)
+    np.testing.assert_array_equal(a.keypoints, b.keypoints)
+    np.testing.assert_allclose(b.scores, a.scores, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(b.orientations, a.orientations, atol=1e-4)
+    np.testing.assert_allclose(b.descriptors, a.descriptors, atol=1e-5)
+    compiled = _detect_and_describe._cache_size()
+    for m in (n - 3, n + 1):
+        assert bucket_size(m) == bucket_size(n)
+        detect_and_describe(variables, _cloud(m, m, extent), config=CFG)
+    assert _detect_and_describe._cache_size() == compiled
 
 
 def test_bad_input_errors(variables):
