@@ -35,6 +35,8 @@ def main(argv=None) -> None:
     ap.add_argument("--max", type=int, default=16000, help="most points of a cloud (<= 16,384)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
+    if args.clouds < 1 or not 64 <= args.min <= args.max:
+        ap.error("need --clouds >= 1 and 64 <= --min <= --max")
 
     points = load_cloud()
     variables, config, wsrc = get_variables(FeatNetConfig(), points)

@@ -1,6 +1,7 @@
 """The entry points' persistent compilation cache (experiments/_cli.py): where it goes, how it is
 turned off, and that an unusable folder only warns."""
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -9,7 +10,7 @@ import pytest
 
 from experiments import _cli
 
-sys.path.insert(0, str(Path(__file__).parent))
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
@@ -56,11 +57,6 @@ def test_unwritable_folder_warns_and_runs_without(tmp_path, restore_cache_dir):
 ])
 def test_help_lists_the_shared_flags(module, expected):
     """--help shows the flags defined in experiments/_cli.py beside the module's own."""
-    import subprocess
-    import sys
-
-    from _cli import REPO   # tests/_cli.py
-
     r = subprocess.run([sys.executable, "-m", f"experiments.{module}", "--help"], cwd=REPO,
                        capture_output=True, text=True, timeout=120)
     assert "Traceback" not in r.stderr, r.stderr        # (absl exits with status 1 on --help)
