@@ -14,6 +14,10 @@ Implementation notes (no effect on the function computed):
   transposes flax's generic BatchNorm produced.
 - The descriptor's Dense on ``concat(point feature, pooled feature)`` is computed as
   ``h @ W[:64] + (pooled @ W[64:])`` broadcast over the points: the same product, half the FLOPs.
+- Both networks also take :class:`~featnet_jax.packing.Tiers`: the clusters of a training batch
+  sorted by occupancy into tiers of fewer slots, each slot weighted by the dense slots it stands
+  for (copies of a cluster's first point fill the rest of the dense layout): same BatchNorm
+  moments, pools and outputs on fewer rows.
 - Every per-point product goes through :func:`matmul`, which with ``matmul_dtype="bfloat16"``
   rounds its operands to bfloat16 and accumulates in float32 (forward and backward).
 """
@@ -27,6 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from featnet_jax.config import FeatNetConfig
+from featnet_jax.packing import Tiers
 
 _INIT = nn.initializers.variance_scaling(2.0, "fan_in", "truncated_normal")  # He init
 # products with fewer input channels (the first layer, on x y z) stay float32 under a bfloat16
@@ -88,8 +93,54 @@ class PooledMoments(NamedTuple):
     meansq: jax.Array
 
 
+def _pooled_sums(x, kernel, group_term, weights, chunk_rows, dtype):
+    """(max (G, C_out), min, sum of w*y (C_out,), sum of w*y^2, sum of w) of
+    ``y = x (G, P, C_in) @ kernel (+ group_term (G, C_out))``, chunked; ``weights (G, P)`` or
+    None (every row once)."""
+    g, p, c_in = x.shape
+    c_out = kernel.shape[-1]
+    tg = (jnp.zeros((g, c_out), jnp.float32) if group_term is None else group_term)
+    w = jnp.ones((g, p), jnp.float32) if weights is None else weights.astype(jnp.float32)
+    per = max(1, min(g, chunk_rows // max(p, 1)))
+    n_chunks = -(-g // per)
+    pad = n_chunks * per - g
+    if pad:  # padded groups are zero-weighted in the moments and cut from the pools
+        x = jnp.pad(x, ((0, pad), (0, 0), (0, 0)))
+        tg = jnp.pad(tg, ((0, pad), (0, 0)))
+        w = jnp.pad(w, ((0, pad), (0, 0)))
+    xs = x.reshape(n_chunks, per, p, c_in)
+    ts = tg.reshape(n_chunks, per, c_out)
+    ws = w.reshape(n_chunks, per, p)
+    per_row = weights is not None
+
+    @jax.checkpoint
+    def chunk(xc, tc, wc):
+        y = matmul(xc.reshape(per * p, c_in), kernel, dtype).reshape(per, p, c_out)
+        y = y + tc[:, None, :]
+        if per_row:
+            s1 = jnp.einsum("gp,gpc->c", wc, y)
+            s2 = jnp.einsum("gp,gpc->c", wc, y * y)
+        else:   # wc is 0/1 per group (padding): weight the per-group sums
+            wg = wc[:, 0]
+            s1 = jnp.einsum("g,gc->c", wg, jnp.sum(y, axis=1))
+            s2 = jnp.einsum("g,gc->c", wg, jnp.sum(y * y, axis=1))
+        return jnp.max(y, axis=1), jnp.min(y, axis=1), s1, s2
+
+    def body(carry, inp):
+        mx, mn, s1, s2 = chunk(*inp)
+        return (carry[0] + s1, carry[1] + s2), (mx, mn)
+
+    zero = jnp.zeros((c_out,), jnp.float32)
+    (s1, s2), (mx, mn) = jax.lax.scan(body, (zero, zero), (xs, ts, ws))
+    mx = mx.reshape(n_chunks * per, c_out)[:g]
+    mn = mn.reshape(n_chunks * per, c_out)[:g]
+    total = jnp.float32(g * p) if weights is None else jnp.sum(w)
+    return mx, mn, s1, s2, total
+
+
 def pooled_dense(x: jax.Array, kernel: jax.Array, group_term: jax.Array | None = None,
-                 chunk_rows: int = 4096, dtype: str = "float32") -> PooledMoments:
+                 chunk_rows: int = 4096, dtype: str = "float32",
+                 weights: jax.Array | None = None) -> PooledMoments:
     """Max/min over the points and batch moments of ``y = x @ kernel (+ group_term)``, chunked.
 
     ``y`` (the widest activation of both networks, e.g. 18 clouds x 512 clusters x 64 points x
@@ -106,6 +157,8 @@ def pooled_dense(x: jax.Array, kernel: jax.Array, group_term: jax.Array | None =
       chunk_rows: rows (points) per scan step, rounded down to whole groups (no effect on the
         result).
       dtype: operand type of the product (:func:`matmul`).
+      weights: optional (..., P) weight of each row in the moments (``packing.Tiers``); None:
+        every row once.
 
     Returns:
       PooledMoments with max/min (..., C_out) and mean/meansq (C_out,).
@@ -113,39 +166,27 @@ def pooled_dense(x: jax.Array, kernel: jax.Array, group_term: jax.Array | None =
     lead, p, c_in = x.shape[:-2], x.shape[-2], x.shape[-1]
     c_out = kernel.shape[-1]
     g = math.prod(lead)
-    xg = x.reshape(g, p, c_in)
-    tg = (jnp.zeros((g, c_out), jnp.float32) if group_term is None
-          else group_term.reshape(g, c_out))
-    per = max(1, min(g, chunk_rows // max(p, 1)))
-    n_chunks = -(-g // per)
-    pad = n_chunks * per - g
-    w = jnp.ones((g,), jnp.float32)
-    if pad:  # padded groups are zero-weighted in the moments and cut from the pools
-        xg = jnp.pad(xg, ((0, pad), (0, 0), (0, 0)))
-        tg = jnp.pad(tg, ((0, pad), (0, 0)))
-        w = jnp.pad(w, (0, pad))
-    xs = xg.reshape(n_chunks, per, p, c_in)
-    ts = tg.reshape(n_chunks, per, c_out)
-    ws = w.reshape(n_chunks, per)
+    mx, mn, s1, s2, total = _pooled_sums(
+        x.reshape(g, p, c_in), kernel,
+        None if group_term is None else group_term.reshape(g, c_out),
+        None if weights is None else weights.reshape(g, p), chunk_rows, dtype)
+    return PooledMoments(mx.reshape(lead + (c_out,)), mn.reshape(lead + (c_out,)),
+                         s1 / total, s2 / total)
 
-    @jax.checkpoint
-    def chunk(xc, tc, wc):
-        y = matmul(xc.reshape(per * p, c_in), kernel, dtype).reshape(per, p, c_out)
-        y = y + tc[:, None, :]
-        s1 = jnp.einsum("g,gc->c", wc, jnp.sum(y, axis=1))
-        s2 = jnp.einsum("g,gc->c", wc, jnp.sum(y * y, axis=1))
-        return jnp.max(y, axis=1), jnp.min(y, axis=1), s1, s2
 
-    def body(carry, inp):
-        mx, mn, s1, s2 = chunk(*inp)
-        return (carry[0] + s1, carry[1] + s2), (mx, mn)
-
-    zero = jnp.zeros((c_out,), jnp.float32)
-    (s1, s2), (mx, mn) = jax.lax.scan(body, (zero, zero), (xs, ts, ws))
-    rows = g * p
-    mx = mx.reshape(n_chunks * per, c_out)[:g].reshape(lead + (c_out,))
-    mn = mn.reshape(n_chunks * per, c_out)[:g].reshape(lead + (c_out,))
-    return PooledMoments(mx, mn, s1 / rows, s2 / rows)
+def pooled_dense_tiers(x: Tiers, kernel: jax.Array,
+                       group_terms: Sequence[jax.Array] | None = None,
+                       chunk_rows: int = 4096, dtype: str = "float32") -> PooledMoments:
+    """:func:`pooled_dense` over all tiers of ``x``: max/min (G, C_out) in tier order, moments
+    over the rows of the dense layout. ``group_terms``: one (n_t, C_out) per tier, or None."""
+    weights = [None] * len(x.sizes) if x.weights is None else x.parts(x.weights)
+    outs = [_pooled_sums(p, kernel, None if group_terms is None else group_terms[i],
+                         weights[i], chunk_rows, dtype)
+            for i, p in enumerate(x.parts())]
+    total = sum(o[4] for o in outs)
+    return PooledMoments(jnp.concatenate([o[0] for o in outs]),
+                         jnp.concatenate([o[1] for o in outs]),
+                         sum(o[2] for o in outs) / total, sum(o[3] for o in outs) / total)
 
 
 class BatchNorm(nn.Module):
@@ -160,9 +201,12 @@ class BatchNorm(nn.Module):
     epsilon: float = 1e-3
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool, relu: bool = False,
-                 pool: bool = False, pooled: PooledMoments | None = None) -> jax.Array:
+    def __call__(self, x: jax.Array | Tiers | None, train: bool, relu: bool = False,
+                 pool: bool = False, pooled: PooledMoments | None = None):
         """Normalise ``x (..., C)``; optionally ReLU, then max-pool over axis -2.
+
+        ``x`` may be :class:`~featnet_jax.packing.Tiers` (clusters packed by occupancy): the
+        moments are those of the dense layout, the result is Tiers, or ``(G, C)`` pooled.
 
         With ``pool``, ``max_p act(a * x_p + b) = act(a * max_p x_p + b)`` for a >= 0 (and with
         the min for a < 0), act being identity or ReLU (both non-decreasing): the result is
@@ -172,17 +216,23 @@ class BatchNorm(nn.Module):
         that was never materialised (:func:`pooled_dense`); then ``x`` is ignored (pass None) and
         the result is the pooled one.
         """
-        c = x.shape[-1] if pooled is None else pooled.max.shape[-1]
+        tiers = isinstance(x, Tiers)
+        if pooled is not None:
+            c = pooled.max.shape[-1]
+        else:
+            c = x.channels if tiers else x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
         ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
         ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
         if train:
-            if pooled is None:
+            if pooled is not None:
+                mean, meansq = pooled.mean, pooled.meansq
+            elif tiers:
+                mean, meansq = x.moments()
+            else:
                 x2 = x.reshape(-1, c)
                 mean, meansq = jnp.mean(x2, axis=0), jnp.mean(jnp.square(x2), axis=0)
-            else:
-                mean, meansq = pooled.mean, pooled.meansq
             var = jnp.maximum(meansq - jnp.square(mean), 0.0)
             if not self.is_initializing():
                 m = self.momentum
@@ -192,20 +242,26 @@ class BatchNorm(nn.Module):
             mean, var = ra_mean.value, ra_var.value
         mul = scale * jax.lax.rsqrt(var + self.epsilon)
         shift = bias - mean * mul
+        act = nn.relu if relu else (lambda v: v)
         if pooled is not None:
             x = jnp.where(mul >= 0, pooled.max, pooled.min)
         elif pool:
-            x = jnp.where(mul >= 0, jnp.max(x, axis=-2), jnp.min(x, axis=-2))
-        y = x * mul + shift
-        return nn.relu(y) if relu else y
+            x = (x.pool(mul >= 0) if tiers
+                 else jnp.where(mul >= 0, jnp.max(x, axis=-2), jnp.min(x, axis=-2)))
+        elif tiers:
+            return x.map(lambda p: act(p * mul + shift))
+        return act(x * mul + shift)
 
 
-def _matmul2d(x: jax.Array, kernel: jax.Array, dtype: str = "float32") -> jax.Array:
-    """``x (..., C_in) @ kernel (C_in, C_out)`` on the (rows, channels) view.
+def _matmul2d(x: jax.Array | Tiers, kernel: jax.Array, dtype: str = "float32"):
+    """``x (..., C_in) @ kernel (C_in, C_out)`` on the (rows, channels) view (each part of
+    Tiers).
 
     XLA:CPU differentiates a 2-D matmul with two plain GEMMs; on (..., P, C) inputs the weight
     gradient contracts several axes and was measured 2x slower.
     """
+    if isinstance(x, Tiers):
+        return x.map(lambda r: matmul(r, kernel, dtype))
     y = matmul(x.reshape(-1, x.shape[-1]), kernel, dtype)
     return y.reshape(x.shape[:-1] + (kernel.shape[-1],))
 
@@ -243,9 +299,10 @@ class SharedMLP(nn.Module):
     matmul_dtype: str = "float32"
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+    def __call__(self, x: jax.Array | Tiers, train: bool):
         """x (..., C_in) -> (..., widths[-1]); with ``pool``, the last layer's output is
-        max-pooled over axis -2: (..., P, C_in) -> (..., widths[-1]).
+        max-pooled over axis -2: (..., P, C_in) -> (..., widths[-1]). Tiers in, Tiers out (or
+        ``(G, widths[-1])`` pooled, in tier order).
 
         In training, a pooled last layer is computed chunk by chunk (:func:`pooled_dense`)."""
         n = len(self.widths)
@@ -253,12 +310,17 @@ class SharedMLP(nn.Module):
             last = i + 1 == n
             bn = BatchNorm(self.bn_decay, self.bn_epsilon, name=f"bn_{i}")
             relu = self.final_relu or not last
-            kernel = DenseKernel(w, name=f"dense_{i}")(x.shape[-1])
+            c_in = x.channels if isinstance(x, Tiers) else x.shape[-1]
+            kernel = DenseKernel(w, name=f"dense_{i}")(c_in)
             if self.pool and last:
                 if train:
-                    return bn(None, train, relu=relu,
-                              pooled=pooled_dense(x, kernel, chunk_rows=self.chunk_rows,
-                                                  dtype=self.matmul_dtype))
+                    if isinstance(x, Tiers):
+                        pooled = pooled_dense_tiers(x, kernel, chunk_rows=self.chunk_rows,
+                                                    dtype=self.matmul_dtype)
+                    else:
+                        pooled = pooled_dense(x, kernel, chunk_rows=self.chunk_rows,
+                                              dtype=self.matmul_dtype)
+                    return bn(None, train, relu=relu, pooled=pooled)
                 return bn(_matmul2d(x, kernel, self.matmul_dtype), train, relu=relu, pool=True)
             x = bn(_matmul2d(x, kernel, self.matmul_dtype), train, relu=relu)
         return x
@@ -274,8 +336,9 @@ class Detector(nn.Module):
     config: FeatNetConfig = FeatNetConfig()
 
     @nn.compact
-    def __call__(self, grouped: jax.Array, train: bool):
-        """grouped: (..., M, nsample, 3). Returns attention (..., M) >= 0, orientation (..., M)."""
+    def __call__(self, grouped: jax.Array | Tiers, train: bool):
+        """grouped: (..., M, nsample, 3), or Tiers of G clusters. Returns attention (..., M) >= 0
+        and orientation (..., M) radians ((G,) each, in tier order, for Tiers)."""
         cfg = self.config
         bn = dict(bn_decay=cfg.bn_decay, bn_epsilon=cfg.bn_epsilon)
         # per-point layers in cfg.matmul_dtype; the per-cluster head stays float32
@@ -299,25 +362,37 @@ class Descriptor(nn.Module):
     config: FeatNetConfig = FeatNetConfig()
 
     @nn.compact
-    def __call__(self, grouped: jax.Array, train: bool) -> jax.Array:
-        """grouped: (..., M, nsample, 3) canonical clusters. Returns (..., M, d) unit vectors."""
+    def __call__(self, grouped: jax.Array | Tiers, train: bool) -> jax.Array:
+        """grouped: (..., M, nsample, 3) canonical clusters, or Tiers of G clusters. Returns
+        (..., M, d) unit vectors ((G, d) in tier order for Tiers)."""
         cfg = self.config
         bn = dict(bn_decay=cfg.bn_decay, bn_epsilon=cfg.bn_epsilon)
         h = SharedMLP(cfg.descriptor_mlp, matmul_dtype=cfg.matmul_dtype, name="point_mlp",
                       **bn)(grouped, train)
-        pooled = jnp.max(h, axis=-2, keepdims=True)
-        c = h.shape[-1]
+        tiers = isinstance(h, Tiers)
+        c = h.channels if tiers else h.shape[-1]
         mid = cfg.descriptor_mid if cfg.descriptor_dim <= 64 else max(cfg.descriptor_mid, 256)
         kernel = self.param("mid_kernel", _INIT, (2 * c, mid), jnp.float32)
-        # concat([h, broadcast(pooled)]) @ kernel == h @ kernel[:c] + pooled @ kernel[c:]
-        group_term = pooled @ kernel[c:]                        # (..., 1, mid)
         mid_bn = BatchNorm(cfg.bn_decay, cfg.bn_epsilon, name="mid_bn")
-        if train:
-            h = mid_bn(None, train, pooled=pooled_dense(h, kernel[:c], group_term[..., 0, :],
-                                                        cfg.pool_chunk_rows, cfg.matmul_dtype))
+        # concat([h, broadcast(pooled)]) @ kernel == h @ kernel[:c] + pooled @ kernel[c:]
+        if tiers:
+            group_term = h.pool() @ kernel[c:]                       # (G, mid)
+            if train:
+                h = mid_bn(None, train, pooled=pooled_dense_tiers(
+                    h, kernel[:c], h.split(group_term), cfg.pool_chunk_rows,
+                    cfg.matmul_dtype))
+            else:
+                y = _matmul2d(h, kernel[:c], cfg.matmul_dtype)
+                h = mid_bn(y.map(lambda r: r + h.broadcast(group_term)), train, pool=True)
         else:
-            h = mid_bn(_matmul2d(h, kernel[:c], cfg.matmul_dtype) + group_term, train,
-                       pool=True)
+            group_term = jnp.max(h, axis=-2, keepdims=True) @ kernel[c:]     # (..., 1, mid)
+            if train:
+                h = mid_bn(None, train, pooled=pooled_dense(h, kernel[:c], group_term[..., 0, :],
+                                                            cfg.pool_chunk_rows,
+                                                            cfg.matmul_dtype))
+            else:
+                h = mid_bn(_matmul2d(h, kernel[:c], cfg.matmul_dtype) + group_term, train,
+                           pool=True)
         f = SharedMLP((cfg.descriptor_dim,), final_relu=False, name="out_mlp", **bn)(h, train)
         return f * jax.lax.rsqrt(jnp.maximum(jnp.sum(f * f, axis=-1, keepdims=True), 1e-12))
 
@@ -332,12 +407,14 @@ class FeatNet(nn.Module):
         self.detector = Detector(self.config)
         self.descriptor = Descriptor(self.config)
 
-    def detect(self, grouped: jax.Array, train: bool = False):
-        """grouped (..., M, ns, 3) -> attention (..., M) >= 0, orientation (..., M) radians."""
+    def detect(self, grouped: jax.Array | Tiers, train: bool = False):
+        """grouped (..., M, ns, 3) -> attention (..., M) >= 0, orientation (..., M) radians
+        (Tiers of G clusters -> (G,) each, in tier order)."""
         return self.detector(grouped, train)
 
-    def describe(self, grouped_canonical: jax.Array, train: bool = False) -> jax.Array:
-        """grouped_canonical (..., M, ns, 3) -> (..., M, d) unit descriptors."""
+    def describe(self, grouped_canonical: jax.Array | Tiers, train: bool = False) -> jax.Array:
+        """grouped_canonical (..., M, ns, 3) -> (..., M, d) unit descriptors (Tiers of G
+        clusters -> (G, d), in tier order)."""
         return self.descriptor(grouped_canonical, train)
 
     def __call__(self, grouped: jax.Array, train: bool = False):
