@@ -65,6 +65,16 @@ def get_base_config() -> ml_collections.ConfigDict:
     c.optimizer.grad_clip_norm = 0.0      # 0: no clipping
     c.optimizer.trainable = "all"         # all | detector | descriptor (the other is frozen)
 
+    # Clusters packed by occupancy (featnet_jax.packing): the same step on fewer rows, with
+    # tiers of step, 2*step, ..., nsample slots planned from the first calibration_batches
+    # batches of a phase (+ margin, a fraction of the clusters); a batch that does not fit its
+    # tiers runs on the dense layout (metric "packed" 0).
+    c.packing = ml_collections.ConfigDict()
+    c.packing.enabled = True
+    c.packing.step = 8
+    c.packing.margin = 0.02
+    c.packing.calibration_batches = 4
+
     # Checkpoints, validation, logging (steps are counted within a phase).
     c.checkpoint_every_steps = 500
     c.keep_checkpoints = 3        # the last few; the best by validation FPR@95 is kept as well

@@ -37,4 +37,5 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.eval_num_pairs = 16
     c.eval_batch_size = 8
     c.log_every_steps = 1
+    c.packing.step = 8            # one tier of nsample = 8 slots: the dense layout (fast compile)
     return c

@@ -365,11 +365,40 @@ def _initial_state(cfg: FeatNetConfig, key, tx, num_points: int):
 
 
 @functools.lru_cache(maxsize=8)
-def _train_step_fn(cfg: FeatNetConfig, mode: str, loss: str, trainable: str = "all"):
+def _train_step_fn(cfg: FeatNetConfig, mode: str, loss: str, trainable: str = "all",
+                   tiers: tuple | None = None):
     """``training.make_train_step``, compiled once per process for each (config, mode, loss,
-    trainable)."""
+    trainable, tiers)."""
     from featnet_jax.training import make_train_step
-    return make_train_step(cfg, mode=mode, loss=loss, trainable=trainable)
+    return make_train_step(cfg, mode=mode, loss=loss, trainable=trainable, tiers=tiers)
+
+
+def plan_packing(config: ml_collections.ConfigDict, pipeline, cfg: FeatNetConfig, loss: str,
+                 base_rng: jax.Array, mesh) -> tuple | None:
+    """Tier sizes for the clusters packed by occupancy (``featnet_jax.packing``), planned from
+    the cluster counts of the phase's first ``packing.calibration_batches`` batches (the same
+    batches and keys on every resume, so the same compiled step); None when packing is off
+    (``packing.enabled``), the mesh has several devices (the packing sorts all clusters of the
+    batch, a cross-device gather), or the tiers would not save a tenth of the rows.
+    """
+    from featnet_jax.packing import dense_fraction, plan_tiers
+    from featnet_jax.training import batch_cluster_counts
+    pk = config.get("packing")
+    if pk is None or not pk.get("enabled", False):
+        return None
+    if mesh.size > 1:
+        log.info("packing: off on a mesh of %d devices (dense layout)", mesh.size)
+        return None
+    use_pose = "pose" in loss
+    counts = np.stack([
+        np.asarray(batch_cluster_counts(pipeline.batch_at(i), jax.random.fold_in(base_rng, i),
+                                        cfg, use_pose)).ravel()
+        for i in range(max(1, int(pk.calibration_batches)))])
+    tiers = plan_tiers(counts, cfg.nsample, step=int(pk.step), margin=float(pk.margin))
+    frac = dense_fraction(tiers, cfg.nsample)
+    log.info("packing: %d clusters of %d slots, mean %.1f points: tiers %s, %.3f of the dense "
+             "rows", counts.shape[1], cfg.nsample, counts.mean(), tiers, frac)
+    return tiers if frac < 0.9 else None
 
 
 def _run_phase(config, workdir: Path, phase: str, num_steps: int, offset: int, dataset,
@@ -417,8 +446,11 @@ def _run_phase(config, workdir: Path, phase: str, num_steps: int, offset: int, d
     summary["start_step"] = int(start)
 
     state = shd.replicate(state, mesh)
-    step_fn = _train_step_fn(cfg, phase, loss_name, config.optimizer.get("trainable", "all"))
     pipeline = make_pipeline(config, dataset, phase)
+    tiers = plan_packing(config, pipeline, cfg, loss_name, base_rng, mesh)
+    summary["tiers"] = tiers
+    step_fn = _train_step_fn(cfg, phase, loss_name, config.optimizer.get("trainable", "all"),
+                             tiers)
     rows = shd.process_batch_slice(int(config.batch_size))
     logger = logger_factory(offset + start)
 

@@ -81,6 +81,20 @@ def test_resume_after_kill_matches_uninterrupted(data_dir, tmp_path):
     assert saved["model"]["num_clusters"] == 16 and saved["data_dir"] == str(data_dir)
 
 
+def test_packed_clusters_in_a_run(data_dir, tmp_path):
+    """With tiers of 8 and 4 slots (the tiny layout's clusters hold ~4 of 8 points) both phases
+    plan tiers from their first batches and run packed (tests/test_packing.py: the same step as
+    on the dense layout); off with packing.enabled=False."""
+    a = train_loop.train_and_evaluate(_config(data_dir, **{"packing.step": 4}, full_steps=1),
+                                      tmp_path / "a", progress=False)
+    for phase in ("pretrain", "full"):
+        tiers = a["phases"][phase]["tiers"]
+        assert tiers and [c for c, _ in tiers] == [8, 4], tiers
+    assert [m["packed"] for m in _metrics(tmp_path / "a")] == [1.0] * 3
+    off = _config(data_dir, **{"packing.enabled": False, "packing.step": 4})
+    assert train_loop.plan_packing(off, None, None, "weak", None, None) is None
+
+
 def test_full_phase_starts_from_pretrained_descriptor(data_dir, tmp_path):
     cfg = _config(data_dir, pretrain_steps=2)
     train_loop.train_and_evaluate(cfg, tmp_path, phase="pretrain", progress=False)
