@@ -1,17 +1,19 @@
 """Benchmark: the paper-configuration train step (B = 6 triplets, 4,096 points, K = 512, ns 64).
 
     python benchmarks/train_step.py [--mode full|pretrain] [--loss weak|pose|weak+pose] [--runs 5]
-                                    [--dtypes float32,bfloat16]
+                                    [--dtypes float32,bfloat16] [--layouts dense,packed]
 
 Prints a readable report, then one JSON line (median_s, compile_s, gflops, gflops_per_s,
 matmul_peak_gflops, load1, ...; the bfloat16 mixed-precision step's figures with a ``bf16_``
-prefix, timed in the same run). FLOPs: XLA's cost analysis of the compiled step when available,
+prefix, the packed layout's (clusters packed by occupancy, featnet_jax/packing.py) with a
+``packed_`` prefix, packed_over_dense; all timed in the same run, interleaved). FLOPs: XLA's cost analysis of the compiled step when available,
 and the analytic count of the networks' matrix products (forward + 2x backward) beside it.
 """
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import time
 
@@ -24,7 +26,9 @@ import optax  # noqa: E402
 
 from _common import gemm_gflops, machine_load, matmul_peak_gflops, print_json, time_fn  # noqa: E402
 from featnet_jax.config import FeatNetConfig  # noqa: E402
-from featnet_jax.training import create_train_state, make_train_step  # noqa: E402
+from featnet_jax.packing import dense_fraction, plan_tiers  # noqa: E402
+from featnet_jax.training import (batch_cluster_counts, create_train_state,  # noqa: E402
+                                  make_train_step)
 
 
 def analytic_gflop(cfg: FeatNetConfig, clouds: int, mode: str) -> float:
@@ -66,10 +70,11 @@ def synthetic_batch(rng: np.random.Generator, b: int, n: int) -> dict[str, np.nd
             "has_pose": np.ones(b, bool)}
 
 
-def time_step(cfg: FeatNetConfig, mode: str, loss: str, batch, runs: int) -> dict:
-    """Compile and time one train step of ``cfg``: compile_s, XLA's FLOP count, median etc."""
+def compile_step(cfg: FeatNetConfig, mode: str, loss: str, batch, tiers=None) -> dict:
+    """Compile one train step of ``cfg`` (``tiers``: clusters packed by occupancy): a ``run``
+    callable, compile_s, XLA's FLOP count."""
     state = create_train_state(jax.random.PRNGKey(0), cfg, optax.adam(1e-5))
-    step = make_train_step(cfg, mode, loss)
+    step = make_train_step(cfg, mode, loss, tiers=tiers)
     key = jax.random.PRNGKey(1)
     t0 = time.perf_counter()
     compiled = step.lower(state, batch, key).compile()
@@ -85,12 +90,29 @@ def time_step(cfg: FeatNetConfig, mode: str, loss: str, batch, runs: int) -> dic
 
     def run():
         holder["state"], m = compiled(holder["state"], batch, key)
-        return m["loss"]
+        return m
 
-    cpu0 = time.process_time()
-    t = time_fn(run, runs=runs)
-    cpu_per_step = (time.process_time() - cpu0) / (runs + 1)  # process CPU seconds a step
-    return dict(t, compile_s=compile_s, xla_gflop=xla_gflop, cpu_s_per_step=cpu_per_step)
+    return {"run": run, "compile_s": compile_s, "xla_gflop": xla_gflop}
+
+
+def time_alternating(variants: dict[str, dict], runs: int) -> dict[str, dict]:
+    """Time every variant's ``run`` ``runs`` times, interleaved (one call of each in turn, so
+    that drifts of the machine's speed hit all alike), after one warm-up call each."""
+    times = {name: [] for name in variants}
+    cpu = {name: 0.0 for name in variants}
+    last = {}
+    for name, v in variants.items():
+        last[name] = jax.block_until_ready(v["run"]())
+    for _ in range(runs):
+        for name, v in variants.items():
+            c0, t0 = time.process_time(), time.perf_counter()
+            last[name] = jax.block_until_ready(v["run"]())
+            times[name].append(time.perf_counter() - t0)
+            cpu[name] += time.process_time() - c0
+    return {name: dict(v, median_s=statistics.median(times[name]), min_s=min(times[name]),
+                       max_s=max(times[name]), runs=runs, cpu_s_per_step=cpu[name] / runs,
+                       metrics=last[name])
+            for name, v in variants.items()}
 
 
 def main() -> None:
@@ -102,8 +124,22 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=4096)
     ap.add_argument("--dtypes", default="float32,bfloat16",
                     help="comma-separated matmul_dtype values to time, side by side")
+    ap.add_argument("--layouts", default="dense,packed",
+                    help="comma-separated cluster layouts to time, side by side: dense (every "
+                         "cluster nsample slots) and packed (tiers by occupancy, "
+                         "featnet_jax/packing.py, planned on batches of other seeds)")
+    ap.add_argument("--pack_step", type=int, default=8, help="tier capacity step (slots)")
+    ap.add_argument("--pack_margin", type=float, default=0.02,
+                    help="tier margin, a fraction of the clusters")
     args = ap.parse_args()
     dtypes = [d for d in args.dtypes.split(",") if d]
+    layouts = [x for x in args.layouts.split(",") if x]
+    if args.runs < 1 or args.batch < 1 or args.points < 1:
+        ap.error("--runs, --batch and --points must be positive")
+    bad = [x for x in layouts if x not in ("dense", "packed")] + [
+        d for d in dtypes if d not in ("float32", "bfloat16")]
+    if bad or not layouts or not dtypes:
+        ap.error(f"unknown or missing --layouts/--dtypes value(s): {bad}")
 
     cfg = FeatNetConfig()
     load_before = machine_load()
@@ -113,8 +149,23 @@ def main() -> None:
     layer_rate = gemm_gflops(rows, cfg.detector_mlp[-2], cfg.detector_mlp[-1])
     batch = synthetic_batch(np.random.default_rng(0), args.batch, args.points)
     gflop = analytic_gflop(cfg, 3 * args.batch, args.mode)
-    res = {dt: time_step(cfg.replace(matmul_dtype=dt), args.mode, args.loss, batch, args.runs)
-           for dt in dtypes}
+    use_pose = "pose" in args.loss
+    tiers, frac, counts = None, 1.0, None
+    if "packed" in layouts:   # planned on two batches of other seeds, as the train loop does
+        samples = [synthetic_batch(np.random.default_rng(s), args.batch, args.points)
+                   for s in (1, 2)]
+        sample_counts = np.stack([np.asarray(batch_cluster_counts(
+            sb, jax.random.PRNGKey(s), cfg, use_pose)).ravel() for s, sb in enumerate(samples)])
+        tiers = plan_tiers(sample_counts, cfg.nsample, args.pack_step, args.pack_margin)
+        frac = dense_fraction(tiers, cfg.nsample)
+        counts = np.asarray(batch_cluster_counts(batch, jax.random.PRNGKey(1), cfg, use_pose))
+    variants = {}
+    for dt in dtypes:
+        for layout in layouts:
+            variants[(dt, layout)] = compile_step(cfg.replace(matmul_dtype=dt), args.mode,
+                                                  args.loss, batch,
+                                                  tiers if layout == "packed" else None)
+    res = time_alternating(variants, args.runs)
     load_after = machine_load()
     figures = {
         "benchmark": "train_step", "mode": args.mode, "loss": args.loss,
@@ -124,30 +175,50 @@ def main() -> None:
         "load1_before": load_before["load1"], "load1_after": load_after["load1"],
         "cpus": load_before["cpus"], "target_s": 1.2,
     }
-    for dt, r in res.items():
-        pre = "" if dt == "float32" else "bf16_"
+    if tiers is not None:
+        figures.update(packed_tiers=[list(t) for t in tiers], packed_rows_fraction=frac,
+                       mean_cluster_points=float(counts.mean()))
+    for (dt, layout), r in res.items():
+        pre = ("" if dt == "float32" else "bf16_") + ("" if layout == "dense" else "packed_")
         figures.update({pre + "median_s": r["median_s"], pre + "min_s": r["min_s"],
                         pre + "max_s": r["max_s"], pre + "runs": r["runs"],
                         pre + "compile_s": r["compile_s"],
                         pre + "cpu_s_per_step": r["cpu_s_per_step"],
                         pre + "xla_cost_gflops": r["xla_gflop"],
                         pre + "gflops_per_s": gflop / r["median_s"]})
-    if "float32" in res and "bfloat16" in res:
-        figures["bf16_over_f32"] = res["bfloat16"]["median_s"] / res["float32"]["median_s"]
+        if layout == "packed":
+            figures[pre + "ran_packed"] = float(r["metrics"]["packed"])
+    for dt in dtypes:
+        pre = "" if dt == "float32" else "bf16_"
+        if (dt, "dense") in res and (dt, "packed") in res:
+            figures[pre + "packed_over_dense"] = (res[(dt, "packed")]["median_s"]
+                                                  / res[(dt, "dense")]["median_s"])
+    if ("float32", "dense") in res and ("bfloat16", "dense") in res:
+        figures["bf16_over_f32"] = (res[("bfloat16", "dense")]["median_s"]
+                                    / res[("float32", "dense")]["median_s"])
     print(f"train step ({args.mode}, loss {args.loss}), B={args.batch} triplets x "
           f"{args.points} points, K={cfg.num_clusters}, nsample={cfg.nsample}")
-    print(f"  matmul FLOPs     {gflop:8.1f} GFLOP (paper layers, fwd+bwd)")
-    for dt, r in res.items():
-        print(f"  matmul_dtype={dt}")
+    print(f"  matmul FLOPs     {gflop:8.1f} GFLOP (paper layers, fwd+bwd, dense layout)")
+    if tiers is not None:
+        print(f"  packed layout    tiers {tiers} (planned on 2 other batches): {frac:.3f} of the "
+              f"dense rows; this batch's clusters hold {counts.mean():.1f} of "
+              f"{cfg.nsample} points on average")
+    for (dt, layout), r in res.items():
+        print(f"  matmul_dtype={dt}, {layout} layout"
+              + (f" (ran packed: {bool(r['metrics']['packed'])})" if layout == "packed" else ""))
         print(f"    compile          {r['compile_s']:8.2f} s")
         print(f"    median of {r['runs']}      {r['median_s']:8.3f} s   (min {r['min_s']:.3f}, "
               f"max {r['max_s']:.3f}; target <= 1.2 s)")
         print(f"    CPU time a step  {r['cpu_s_per_step']:8.3f} s   (all threads; less sensitive "
               f"to load)")
-        print(f"    achieved         {gflop / r['median_s']:8.1f} GFLOP/s; XLA cost analysis "
-              f"{r['xla_gflop']:.1f} GFLOP")
+        print(f"    achieved         {gflop / r['median_s']:8.1f} GFLOP/s (dense-layout FLOPs); "
+              f"XLA cost analysis {r['xla_gflop']:.1f} GFLOP")
+    for dt in dtypes:
+        pre = "" if dt == "float32" else "bf16_"
+        if pre + "packed_over_dense" in figures:
+            print(f"  {dt}: packed / dense time {figures[pre + 'packed_over_dense']:8.2f}")
     if "bf16_over_f32" in figures:
-        print(f"  bfloat16 / float32 time {figures['bf16_over_f32']:8.2f}")
+        print(f"  bfloat16 / float32 time (dense) {figures['bf16_over_f32']:8.2f}")
     print(f"  float32 matmul peak {peak:.1f} GFLOP/s; widest layer {layer_rate:.1f} GFLOP/s as "
           f"one ({rows} x {cfg.detector_mlp[-2]}) @ ({cfg.detector_mlp[-2]} x "
           f"{cfg.detector_mlp[-1]}) product -> {gflop / layer_rate:.2f} s for the step's FLOPs "

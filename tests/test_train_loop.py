@@ -120,8 +120,8 @@ def test_nan_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, monkeypatc
     cfg = _config(data_dir, pretrain_steps=4)
     real = train_loop._train_step_fn
 
-    def poisoned(cfg_, mode, loss, trainable="all"):
-        step = real(cfg_, mode, loss, trainable)
+    def poisoned(cfg_, mode, loss, trainable="all", tiers=None):
+        step = real(cfg_, mode, loss, trainable, tiers)
 
         def run(state, batch, key):
             bad = int(state.step) == 2          # the 3rd step
