@@ -3,6 +3,7 @@ validation, logs and the command line (tiny config on a tiny generated layout)."
 import json
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import jax
@@ -81,18 +82,33 @@ def test_resume_after_kill_matches_uninterrupted(data_dir, tmp_path):
     assert saved["model"]["num_clusters"] == 16 and saved["data_dir"] == str(data_dir)
 
 
-def test_packed_clusters_in_a_run(data_dir, tmp_path):
-    """With tiers of 8 and 4 slots (the tiny layout's clusters hold ~4 of 8 points) both phases
-    plan tiers from their first batches and run packed (tests/test_packing.py: the same step as
-    on the dense layout); off with packing.enabled=False."""
-    a = train_loop.train_and_evaluate(_config(data_dir, **{"packing.step": 4}, full_steps=1),
-                                      tmp_path / "a", progress=False)
-    for phase in ("pretrain", "full"):
-        tiers = a["phases"][phase]["tiers"]
-        assert tiers and [c for c, _ in tiers] == [8, 4], tiers
-    assert [m["packed"] for m in _metrics(tmp_path / "a")] == [1.0] * 3
+def test_plan_packing_from_the_first_batches(data_dir):
+    """Tiers of 8 and 4 slots for the tiny layout (its clusters hold ~4 of 8 points), planned
+    from the phase's first batches and the step keys (the same on every resume), holding those
+    batches; none when off, on several devices, or with one tier (the tiny config's step 8).
+    The packed step itself: tests/test_packing.py."""
+    from featnet_jax.datasets import get_dataset
+    from featnet_jax.packing import pack_clusters
+    from featnet_jax.sharding import make_mesh
+    from featnet_jax.training import batch_clusters
+    cfg = _config(data_dir, **{"packing.step": 4})
+    model = train_loop.model_config(cfg)
+    pipeline = train_loop.make_pipeline(cfg, get_dataset(cfg.dataset, cfg.data_dir), "full")
+    rng = jax.random.key(0)
+    mesh = make_mesh(jax.devices()[:1])
+    tiers = train_loop.plan_packing(cfg, pipeline, model, "weak+pose", rng, mesh)
+    assert tiers and [c for c, _ in tiers] == [8, 4], tiers
+    assert tiers == train_loop.plan_packing(cfg, pipeline, model, "weak+pose", rng, mesh)
+    for i in range(int(cfg.packing.calibration_batches)):
+        cl = batch_clusters(pipeline.batch_at(i), jax.random.fold_in(rng, i), model, True)
+        assert bool(pack_clusters(cl["grouped"].reshape(-1, 8, 3), cl["counts"].ravel(),
+                                  tiers)[2])
     off = _config(data_dir, **{"packing.enabled": False, "packing.step": 4})
-    assert train_loop.plan_packing(off, None, None, "weak", None, None) is None
+    assert train_loop.plan_packing(off, pipeline, model, "weak", rng, mesh) is None
+    one_tier = _config(data_dir)
+    assert train_loop.plan_packing(one_tier, pipeline, model, "weak", rng, mesh) is None
+    two_devices = types.SimpleNamespace(size=2)   # only the mesh size is read
+    assert train_loop.plan_packing(cfg, pipeline, model, "weak", rng, two_devices) is None
 
 
 def test_full_phase_starts_from_pretrained_descriptor(data_dir, tmp_path):
