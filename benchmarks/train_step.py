@@ -70,6 +70,17 @@ def synthetic_batch(rng: np.random.Generator, b: int, n: int) -> dict[str, np.nd
             "has_pose": np.ones(b, bool)}
 
 
+def layout_batches(dataset: str, data_dir: str, b: int, n: int):
+    """``batch_at(step)`` of the train loop's full-phase pipeline on a training layout."""
+    import configs
+    from featnet_jax import train_loop
+    from featnet_jax.datasets import get_dataset
+    c = configs.get_config("oxford")
+    c.dataset, c.data_dir, c.batch_size, c.num_points = dataset, data_dir, b, n
+    pipeline = train_loop.make_pipeline(c, get_dataset(dataset, data_dir), "full")
+    return lambda step: {k: np.asarray(v) for k, v in pipeline.batch_at(step).items()}
+
+
 def compile_step(cfg: FeatNetConfig, mode: str, loss: str, batch, tiers=None) -> dict:
     """Compile one train step of ``cfg`` (``tiers``: clusters packed by occupancy): a ``run``
     callable, compile_s, XLA's FLOP count."""
@@ -131,6 +142,12 @@ def main() -> None:
     ap.add_argument("--pack_step", type=int, default=8, help="tier capacity step (slots)")
     ap.add_argument("--pack_margin", type=float, default=0.02,
                     help="tier margin, a fraction of the clusters")
+    ap.add_argument("--data_dir", default="",
+                    help="time batches of this training layout (e.g. experiments.make_synthetic "
+                         "output) through the train loop's pipeline (configs/oxford.py sizes, "
+                         "full phase): tiers planned on its batches 0-3, batch 4 timed; default: "
+                         "built-in synthetic road-like clouds")
+    ap.add_argument("--dataset", default="synthetic", help="reader of --data_dir")
     args = ap.parse_args()
     dtypes = [d for d in args.dtypes.split(",") if d]
     layouts = [x for x in args.layouts.split(",") if x]
@@ -147,13 +164,20 @@ def main() -> None:
     # the step's widest layer as one product: detector 128 -> 256 on every point of 3B clouds
     rows = 3 * args.batch * cfg.num_clusters * cfg.nsample
     layer_rate = gemm_gflops(rows, cfg.detector_mlp[-2], cfg.detector_mlp[-1])
-    batch = synthetic_batch(np.random.default_rng(0), args.batch, args.points)
+    if args.data_dir:
+        batch_at = layout_batches(args.dataset, args.data_dir, args.batch, args.points)
+        batch = batch_at(4)
+        samples = [batch_at(i) for i in range(4)]
+        source = f"{args.dataset} layout {args.data_dir}, batch 4 (tiers from batches 0-3)"
+    else:
+        batch = synthetic_batch(np.random.default_rng(0), args.batch, args.points)
+        samples = [synthetic_batch(np.random.default_rng(s), args.batch, args.points)
+                   for s in (1, 2)]
+        source = "built-in synthetic clouds (tiers from 2 batches of other seeds)"
     gflop = analytic_gflop(cfg, 3 * args.batch, args.mode)
     use_pose = "pose" in args.loss
     tiers, frac, counts = None, 1.0, None
-    if "packed" in layouts:   # planned on two batches of other seeds, as the train loop does
-        samples = [synthetic_batch(np.random.default_rng(s), args.batch, args.points)
-                   for s in (1, 2)]
+    if "packed" in layouts:   # planned on other batches, as the train loop does
         sample_counts = np.stack([np.asarray(batch_cluster_counts(
             sb, jax.random.PRNGKey(s), cfg, use_pose)).ravel() for s, sb in enumerate(samples)])
         tiers = plan_tiers(sample_counts, cfg.nsample, args.pack_step, args.pack_margin)
@@ -173,7 +197,7 @@ def main() -> None:
         "nsample": cfg.nsample, "gflops": gflop, "matmul_peak_gflops": peak,
         "layer_gemm_gflops": layer_rate, "floor_at_layer_rate_s": gflop / layer_rate,
         "load1_before": load_before["load1"], "load1_after": load_after["load1"],
-        "cpus": load_before["cpus"], "target_s": 1.2,
+        "cpus": load_before["cpus"], "target_s": 1.2, "data": args.data_dir or "built-in",
     }
     if tiers is not None:
         figures.update(packed_tiers=[list(t) for t in tiers], packed_rows_fraction=frac,
@@ -198,9 +222,10 @@ def main() -> None:
                                     / res[("float32", "dense")]["median_s"])
     print(f"train step ({args.mode}, loss {args.loss}), B={args.batch} triplets x "
           f"{args.points} points, K={cfg.num_clusters}, nsample={cfg.nsample}")
+    print(f"  data             {source}")
     print(f"  matmul FLOPs     {gflop:8.1f} GFLOP (paper layers, fwd+bwd, dense layout)")
     if tiers is not None:
-        print(f"  packed layout    tiers {tiers} (planned on 2 other batches): {frac:.3f} of the "
+        print(f"  packed layout    tiers {tiers}: {frac:.3f} of the "
               f"dense rows; this batch's clusters hold {counts.mean():.1f} of "
               f"{cfg.nsample} points on average")
     for (dt, layout), r in res.items():

@@ -191,55 +191,75 @@ def _sizes_for(batch, cfg, use_pose, key):
     return plan_tiers(counts.reshape(1, -1), cfg.nsample, step=8, margin=0.0)
 
 
+_step_fn = functools.lru_cache(maxsize=None)(make_train_step)   # one compile per variant
+
+
+def _scaled_batch(scale=1.0, seed=4):
+    """``_batch(seed)`` with every coordinate (and the poses' translations) times ``scale``:
+    denser clusters for ``scale < 1``."""
+    batch = dict(_batch(seed=seed))
+    for k in ("anchor", "positive", "negative"):
+        batch[k] = batch[k] * np.float32(scale)
+    T = batch["T_pos_to_anchor"].copy()
+    T[:, :3, 3] *= scale
+    batch["T_pos_to_anchor"] = T
+    return batch
+
+
 @functools.lru_cache(maxsize=None)
-def _one_step(cfg, mode, loss, tiers, seed=4, key=7, lr=1.0):
+def _one_step(cfg, mode, loss, tiers, scale=1.0, key=7, lr=1.0):
     """(metrics, gradients, batch stats) of one SGD step (params move by -lr * grad) on
-    ``_batch(seed)`` with ``PRNGKey(key)``; cached (several tests compare with one dense step)."""
-    batch, key = _batch(seed=seed), jax.random.PRNGKey(key)
+    ``_scaled_batch(scale)`` with ``PRNGKey(key)``; cached (tests compare with one dense step)."""
+    batch, key = _scaled_batch(scale), jax.random.PRNGKey(key)
     state = create_train_state(jax.random.PRNGKey(0), cfg, optax.sgd(lr))
     p0 = jax.tree_util.tree_map(np.asarray, state.params)
-    state, m = make_train_step(cfg, mode, loss, tiers=tiers)(state, batch, key)
+    state, m = _step_fn(cfg, mode, loss, tiers=tiers)(state, batch, key)
     grads = jax.tree_util.tree_map(lambda a, b: (a - np.asarray(b)) / lr, p0, state.params)
     return m, grads, jax.tree_util.tree_map(np.asarray, state.batch_stats)
 
 
-@pytest.mark.parametrize("mode,loss,orientation", [("full", "weak+pose", "pca")])
-def test_train_step_on_tiers_equals_dense(mode, loss, orientation):
-    """The same loss, metrics, gradients and batch statistics with the clusters packed as on the
-    dense layout. (Angles that do not depend on the parameters: with the learned orientation,
-    float-level differences in the angles move max-pool argmaxes, see the next test.)"""
-    cfg = STEP_CFG.replace(margin=1.0, orientation=orientation)   # a margin not yet satisfied
-    if loss != "weak":
-        cfg = cfg.replace(detector_loss="match")
-    batch = _batch(seed=4)
-    key = jax.random.PRNGKey(7)
-    sizes = _sizes_for(batch, cfg, "pose" in loss, key)
-    assert dense_fraction(sizes, NS) < 0.8 and len(sizes) == 2, sizes
-    (m_d, g_d, bs_d), (m_t, g_t, bs_t) = (_one_step(cfg, mode, loss, t) for t in (None, sizes))
-    assert float(m_t["packed"]) == 1.0 and "packed" not in m_d
+def _assert_same_step(dense, packed, grad_tol=1e-4):
+    (m_d, g_d, bs_d), (m_t, g_t, bs_t) = dense, packed
     for k, v in m_d.items():
         np.testing.assert_allclose(float(m_t[k]), float(v), rtol=1e-4, atol=1e-6, err_msg=k)
     scale = float(m_d["grad_norm"])
     assert scale > 0
     for a, b in zip(jax.tree_util.tree_leaves(g_d), jax.tree_util.tree_leaves(g_t)):
-        np.testing.assert_allclose(b, a, atol=1e-4 * scale + 1e-6)
+        np.testing.assert_allclose(b, a, atol=grad_tol * scale + 1e-6)
     for a, b in zip(jax.tree_util.tree_leaves(bs_d), jax.tree_util.tree_leaves(bs_t)):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5)
 
 
-def test_train_step_learned_orientation_and_dense_fallback():
-    """Learned orientation: the same loss and metrics, and gradients within a few per cent.
+def test_train_step_on_tiers_equals_dense_and_falls_back():
+    """The same loss, metrics, gradients and batch statistics with the clusters packed as on the
+    dense layout (pose + match losses; angles that do not depend on the parameters: with the
+    learned orientation, float-level differences in the angles move max-pool argmaxes, see the
+    next test). A denser batch that does not fit the tiers runs dense in the same compiled step
+    (``packed`` 0), with the dense step's results."""
+    cfg = STEP_CFG.replace(margin=1.0, orientation="pca", detector_loss="match")
+    sizes = _sizes_for(_scaled_batch(), cfg, True, jax.random.PRNGKey(7))
+    assert dense_fraction(sizes, NS) < 0.8 and len(sizes) == 2, sizes
+    dense, packed = (_one_step(cfg, "full", "weak+pose", t) for t in (None, sizes))
+    assert float(packed[0]["packed"]) == 1.0 and "packed" not in dense[0]
+    _assert_same_step(dense, ({k: v for k, v in packed[0].items() if k != "packed"},
+                              packed[1], packed[2]))
+    dense, fallback = (_one_step(cfg, "full", "weak+pose", t, scale=0.5) for t in (None, sizes))
+    assert float(fallback[0]["packed"]) == 0.0
+    _assert_same_step(dense, ({k: v for k, v in fallback[0].items() if k != "packed"},
+                              fallback[1], fallback[2]), grad_tol=1e-6)
+
+
+def test_train_step_on_tiers_learned_orientation():
+    """Learned orientation (the default): the same loss and metrics, gradients within a few per
+    cent.
 
     The detector's angle is atan2 of a 2-vector; with fresh weights some clusters' vectors are
     near zero, so float-level differences of the packed forward (angles differ by up to ~1e-4
     rad) move the steep atan2 gradient and the argmaxes of the rotated clusters' max-pools.
     Given the same angles, both networks' gradients on tiers are exact (the tests above).
-    Tiers too small for the batch: the step runs dense (``packed`` 0), the dense step exactly.
     """
     cfg = STEP_CFG.replace(margin=1.0)
-    batch = _batch(seed=4)
-    key = jax.random.PRNGKey(7)
-    sizes = _sizes_for(batch, cfg, False, key)
+    sizes = _sizes_for(_scaled_batch(), cfg, False, jax.random.PRNGKey(7))
     m_d, g_d, _ = _one_step(cfg, "full", "weak", None)
     m_t, g_t, _ = _one_step(cfg, "full", "weak", sizes)
     assert float(m_t["packed"]) == 1.0
@@ -247,11 +267,3 @@ def test_train_step_learned_orientation_and_dense_fallback():
         np.testing.assert_allclose(float(m_t[k]), float(m_d[k]), rtol=1e-4, err_msg=k)
     diff = float(optax.tree.norm(jax.tree_util.tree_map(np.subtract, g_t, g_d)))
     assert diff < 0.05 * float(m_d["grad_norm"]), diff
-    counts = np.asarray(batch_cluster_counts(batch, key, cfg))
-    assert np.sum(counts > 1) > 1
-    too_small = ((NS, 1), (1, counts.size - 1))   # the batch's clusters hold more than one point
-    m_f, g_f, _ = _one_step(cfg, "full", "weak", too_small)
-    assert float(m_f["packed"]) == 0.0
-    np.testing.assert_allclose(float(m_f["loss"]), float(m_d["loss"]), rtol=1e-6)
-    for a, b in zip(jax.tree_util.tree_leaves(g_d), jax.tree_util.tree_leaves(g_f)):
-        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
