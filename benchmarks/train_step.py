@@ -6,8 +6,9 @@
 Prints a readable report, then one JSON line (median_s, compile_s, gflops, gflops_per_s,
 matmul_peak_gflops, load1, ...; the bfloat16 mixed-precision step's figures with a ``bf16_``
 prefix, the packed layout's (clusters packed by occupancy, featnet_jax/packing.py) with a
-``packed_`` prefix, packed_over_dense; all timed in the same run, interleaved). FLOPs: XLA's cost analysis of the compiled step when available,
-and the analytic count of the networks' matrix products (forward + 2x backward) beside it.
+``packed_`` prefix, packed_over_dense; all timed in the same run, interleaved). FLOPs: XLA's
+cost analysis of the compiled step when available, and the analytic count of the networks'
+matrix products (forward + 2x backward) beside it.
 """
 from __future__ import annotations
 
@@ -24,8 +25,10 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
-from _common import gemm_gflops, machine_load, matmul_peak_gflops, print_json, time_fn  # noqa: E402
+import configs  # noqa: E402
+from _common import gemm_gflops, machine_load, matmul_peak_gflops, print_json  # noqa: E402
 from featnet_jax.config import FeatNetConfig  # noqa: E402
+from featnet_jax.errors import UserError  # noqa: E402
 from featnet_jax.packing import dense_fraction, plan_tiers  # noqa: E402
 from featnet_jax.training import (batch_cluster_counts, create_train_state,  # noqa: E402
                                   make_train_step)
@@ -72,7 +75,6 @@ def synthetic_batch(rng: np.random.Generator, b: int, n: int) -> dict[str, np.nd
 
 def layout_batches(dataset: str, data_dir: str, b: int, n: int):
     """``batch_at(step)`` of the train loop's full-phase pipeline on a training layout."""
-    import configs
     from featnet_jax import train_loop
     from featnet_jax.datasets import get_dataset
     c = configs.get_config("oxford")
@@ -139,8 +141,10 @@ def main() -> None:
                     help="comma-separated cluster layouts to time, side by side: dense (every "
                          "cluster nsample slots) and packed (tiers by occupancy, "
                          "featnet_jax/packing.py, planned on batches of other seeds)")
-    ap.add_argument("--pack_step", type=int, default=8, help="tier capacity step (slots)")
-    ap.add_argument("--pack_margin", type=float, default=0.02,
+    packing = configs.get_config("oxford").packing   # the training default
+    ap.add_argument("--pack_step", type=int, default=packing.step,
+                    help="tier capacity step (slots)")
+    ap.add_argument("--pack_margin", type=float, default=packing.margin,
                     help="tier margin, a fraction of the clusters")
     ap.add_argument("--data_dir", default="",
                     help="time batches of this training layout (e.g. experiments.make_synthetic "
@@ -158,6 +162,13 @@ def main() -> None:
     if bad or not layouts or not dtypes:
         ap.error(f"unknown or missing --layouts/--dtypes value(s): {bad}")
 
+    if args.data_dir:   # read first: a bad folder fails before the long measurements
+        try:
+            batch_at = layout_batches(args.dataset, args.data_dir, args.batch, args.points)
+            data_batch, data_samples = batch_at(4), [batch_at(i) for i in range(4)]
+        except UserError as e:
+            ap.error(f"--data_dir: {e}")
+
     cfg = FeatNetConfig()
     load_before = machine_load()
     peak = matmul_peak_gflops()
@@ -165,9 +176,7 @@ def main() -> None:
     rows = 3 * args.batch * cfg.num_clusters * cfg.nsample
     layer_rate = gemm_gflops(rows, cfg.detector_mlp[-2], cfg.detector_mlp[-1])
     if args.data_dir:
-        batch_at = layout_batches(args.dataset, args.data_dir, args.batch, args.points)
-        batch = batch_at(4)
-        samples = [batch_at(i) for i in range(4)]
+        batch, samples = data_batch, data_samples
         source = f"{args.dataset} layout {args.data_dir}, batch 4 (tiers from batches 0-3)"
     else:
         batch = synthetic_batch(np.random.default_rng(0), args.batch, args.points)

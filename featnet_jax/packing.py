@@ -186,6 +186,10 @@ def plan_tiers(counts: np.ndarray, nsample: int, step: int = 8, margin: float = 
     counts = np.asarray(counts)
     if counts.ndim != 2 or counts.shape[1] == 0:
         raise ValueError(f"plan_tiers: counts must be (batches, clusters), got {counts.shape}")
+    if not 1 <= step <= nsample:
+        raise ValueError(f"plan_tiers: step must be in [1, nsample={nsample}] slots, got {step}")
+    if not 0.0 <= margin <= 1.0:
+        raise ValueError(f"plan_tiers: margin must be a fraction in [0, 1], got {margin}")
     g = counts.shape[1]
     caps = list(range(nsample, 0, -step))
     # fraction of clusters with more than cap points, worst sample batch, plus the margin

@@ -364,6 +364,10 @@ def _initial_state(cfg: FeatNetConfig, key, tx, num_points: int):
                         batch_stats=jax.tree_util.tree_map(jnp.asarray, host.batch_stats))
 
 
+#: the least fraction of the dense rows the tiers must save to be used (compile time ~2-3x)
+MIN_PACKED_SAVING = 0.1
+
+
 @functools.lru_cache(maxsize=8)
 def _train_step_fn(cfg: FeatNetConfig, mode: str, loss: str, trainable: str = "all",
                    tiers: tuple | None = None):
@@ -379,7 +383,8 @@ def plan_packing(config: ml_collections.ConfigDict, pipeline, cfg: FeatNetConfig
     the cluster counts of the phase's first ``packing.calibration_batches`` batches (the same
     batches and keys on every resume, so the same compiled step); None when packing is off
     (``packing.enabled``), the mesh has several devices (the packing sorts all clusters of the
-    batch, a cross-device gather), or the tiers would not save a tenth of the rows.
+    batch, a cross-device gather), or the tiers would save less than ``MIN_PACKED_SAVING`` of
+    the rows (not worth the longer compile).
     """
     from featnet_jax.packing import dense_fraction, plan_tiers
     from featnet_jax.training import batch_cluster_counts
@@ -394,11 +399,14 @@ def plan_packing(config: ml_collections.ConfigDict, pipeline, cfg: FeatNetConfig
         np.asarray(batch_cluster_counts(pipeline.batch_at(i), jax.random.fold_in(base_rng, i),
                                         cfg, use_pose)).ravel()
         for i in range(max(1, int(pk.calibration_batches)))])
-    tiers = plan_tiers(counts, cfg.nsample, step=int(pk.step), margin=float(pk.margin))
+    try:
+        tiers = plan_tiers(counts, cfg.nsample, step=int(pk.step), margin=float(pk.margin))
+    except ValueError as e:
+        raise UserError(f"config.packing: {e}") from None
     frac = dense_fraction(tiers, cfg.nsample)
     log.info("packing: %d clusters of %d slots, mean %.1f points: tiers %s, %.3f of the dense "
              "rows", counts.shape[1], cfg.nsample, counts.mean(), tiers, frac)
-    return tiers if frac < 0.9 else None
+    return tiers if frac <= 1.0 - MIN_PACKED_SAVING else None
 
 
 def _run_phase(config, workdir: Path, phase: str, num_steps: int, offset: int, dataset,

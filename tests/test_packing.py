@@ -111,6 +111,10 @@ def test_plan_tiers_holds_its_sample_batches():
     assert dense_fraction(plan_tiers(counts, 64, 8, 0.1), 64) >= frac
     with pytest.raises(ValueError, match="counts must be"):
         plan_tiers(np.zeros(5), 64)
+    with pytest.raises(ValueError, match="step must be"):
+        plan_tiers(counts, 64, step=0)
+    with pytest.raises(ValueError, match="margin must be"):
+        plan_tiers(counts, 64, margin=-0.1)
 
 
 @pytest.mark.parametrize("sizes,match", [

@@ -109,6 +109,9 @@ def test_plan_packing_from_the_first_batches(data_dir):
     assert train_loop.plan_packing(one_tier, pipeline, model, "weak", rng, mesh) is None
     two_devices = types.SimpleNamespace(size=2)   # only the mesh size is read
     assert train_loop.plan_packing(cfg, pipeline, model, "weak", rng, two_devices) is None
+    bad = _config(data_dir, **{"packing.step": 0})
+    with pytest.raises(UserError, match="config.packing: plan_tiers: step must be"):
+        train_loop.plan_packing(bad, pipeline, model, "weak", rng, mesh)
 
 
 def test_full_phase_starts_from_pretrained_descriptor(data_dir, tmp_path):
