@@ -10,6 +10,7 @@ from typing import Callable
 
 from absl import app, flags
 
+from featnet_jax import allocator
 from featnet_jax.errors import UserError
 
 flags.DEFINE_string(
@@ -19,6 +20,11 @@ flags.DEFINE_string(
     "Default: "
     "$JAX_COMPILATION_CACHE_DIR, else ~/.cache/featnet_jax/xla-<jax version>-<CPU hash> "
     "($XDG_CACHE_HOME honoured); 'none' turns it off.")
+flags.DEFINE_bool(
+    "retain_freed_memory", True,
+    "Keep freed memory in the process (glibc mallopt, featnet_jax/allocator.py): XLA's large "
+    "temporary buffers then reuse mapped pages instead of page-faulting fresh ones every step "
+    "(benchmarks/allocator.py measures the gain). Results are identical either way.")
 
 
 def _cpu_fingerprint() -> str:
@@ -65,10 +71,13 @@ def enable_compilation_cache(path: str | None) -> str | None:
 
 def run_main(main: Callable[[list[str]], int | None]) -> None:
     """``absl.app.run`` that turns a :class:`UserError` into one line on stderr and exit code 2,
-    with the persistent compilation cache of ``--compilation_cache`` switched on first."""
+    with the persistent compilation cache of ``--compilation_cache`` switched on first (and
+    freed memory retained, ``--retain_freed_memory``)."""
 
     def wrapped(argv: list[str]) -> int | None:
         try:
+            if flags.FLAGS.retain_freed_memory:
+                allocator.retain_freed_memory()
             enable_compilation_cache(flags.FLAGS.compilation_cache)
             return main(argv)
         except UserError as e:

@@ -11,45 +11,71 @@ import jax
 import jax.numpy as jnp
 
 
-def first_true(mask: jax.Array, k: int, piece: int = 64) -> tuple[jax.Array, jax.Array]:
+def _bits_below(words: jax.Array, pos: jax.Array) -> jax.Array:
+    """Number of set bits of ``words`` (uint32) at positions below ``pos`` (int32 in [0, 32])."""
+    below = jnp.where(pos >= 32, jnp.uint32(0xFFFFFFFF),
+                      (jnp.uint32(1) << jnp.clip(pos, 0, 31).astype(jnp.uint32)) - jnp.uint32(1))
+    return jax.lax.population_count(words & below).astype(jnp.int32)
+
+
+def _search_sorted_right(cum: jax.Array, targets: jax.Array) -> jax.Array:
+    """Per row, the number of entries of ``cum (..., W)`` (non-decreasing) that are <=
+    ``targets (..., k)``: a binary search of ceil(log2(W + 1)) gathers of (..., k) entries."""
+    w = cum.shape[-1]
+    lo = jnp.zeros(targets.shape, jnp.int32)
+    hi = jnp.full(targets.shape, w, jnp.int32)
+    for _ in range(max(1, int(w).bit_length())):
+        mid = (lo + hi) // 2
+        go = jnp.take_along_axis(cum, jnp.minimum(mid, w - 1), axis=-1) <= targets
+        go = go & (mid < w)
+        lo = jnp.where(go, mid + 1, lo)
+        hi = jnp.where(go, hi, mid)
+    return lo
+
+
+def first_true(mask: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
     """Positions of the first ``k`` True entries of each row of ``mask (..., L)``.
 
     The same as ``searchsorted(cumsum(mask), arange(1, k + 1), side="left")``, which XLA:CPU runs
-    slowly (a cumulative sum over a long axis, then a scalar binary search per target: 0.21 s
-    against 0.07 s for this on (16,384 x 1,280) rows). Here the row is cut into pieces of
-    ``piece`` entries: the running count inside each piece is one small matrix product with an
-    upper-triangular matrix of ones (bfloat16 0/1 operands, float32 accumulation: exact integers
-    <= 256); target ``j`` (0-based) lies in the first piece whose cumulative total exceeds ``j``,
-    and its offset there is the number of that piece's entries whose running count is <=
-    ``j - (True entries of the pieces before)``.
+    slowly (a cumulative sum over a long axis, then a scalar binary search per target). Here each
+    row is packed into 32-bit words (one pass over the mask, which XLA fuses with the comparison
+    that makes it, so the mask itself is never stored); a cumulative count of the words' set bits
+    (``population_count``, a small exact float32 product with a triangular matrix of ones) gives
+    by binary search the word that holds target ``j`` (0-based), and a 5-step binary search over
+    the bits of that word, by population counts of its low bits, gives the offset. In the train
+    step's ball query (18 clouds x 512 centres x 4,096 points) this was 4.7x faster than cutting
+    rows into 64-entry pieces with a running count per piece (129 vs 609 ms, interleaved runs).
 
     Args:
       mask: (..., L) bool.
       k: how many positions per row (static).
-      piece: entries per piece (static, <= 256; no effect on the result).
 
     Returns:
       positions (..., k) int32, ascending, ``L`` where a row has fewer than ``k`` True entries;
       totals (...,) int32, the number of True entries of each row.
     """
-    if not 1 <= piece <= 256:
-        raise ValueError(f"first_true: piece must be in [1, 256], got {piece}")
     *lead, n = mask.shape
-    p = -(-n // piece)
-    if p * piece != n:   # pad with False entries, which are never selected
-        mask = jnp.pad(mask, [(0, 0)] * len(lead) + [(0, p * piece - n)])
-    x = mask.astype(jnp.bfloat16).reshape(*lead, p, piece)
-    upper = jnp.triu(jnp.ones((piece, piece), jnp.bfloat16))
-    local = jnp.dot(x, upper, preferred_element_type=jnp.float32).astype(jnp.int32)  # (.., p, piece)
-    tot = local[..., -1]
-    cum = jnp.cumsum(tot, axis=-1)                                 # inclusive, (..., p)
-    j = jnp.arange(k, dtype=jnp.int32)
-    kj = jnp.sum(cum[..., None, :] <= j[:, None], axis=-1, dtype=jnp.int32)   # (..., k)
-    kc = jnp.minimum(kj, p - 1)
-    before = jnp.take_along_axis(cum - tot, kc, axis=-1)
-    rows = jnp.take_along_axis(local, kc[..., None], axis=-2)     # (..., k, piece)
-    inside = jnp.sum(rows <= (j - before)[..., None], axis=-1, dtype=jnp.int32)
-    return jnp.where(kj >= p, n, kc * piece + inside), cum[..., -1]
+    w = -(-n // 32)
+    if w * 32 != n:   # pad with False entries, which are never selected
+        mask = jnp.pad(mask, [(0, 0)] * len(lead) + [(0, w * 32 - n)])
+    bit = jnp.arange(32, dtype=jnp.uint32)
+    words = jnp.sum(mask.reshape(*lead, w, 32).astype(jnp.uint32) << bit, axis=-1,
+                    dtype=jnp.uint32)                                  # (..., W), distinct bits
+    pop = jax.lax.population_count(words).astype(jnp.int32)
+    upper = jnp.triu(jnp.ones((w, w), jnp.float32))                    # sums <= L < 2**24: exact
+    cum = jnp.dot(pop.astype(jnp.float32), upper).astype(jnp.int32)   # inclusive, (..., W)
+    total = cum[..., -1]
+    j = jnp.broadcast_to(jnp.arange(k, dtype=jnp.int32), (*lead, k))
+    wj = jnp.minimum(_search_sorted_right(cum, j), w - 1)            # word of target j
+    rank = j - jnp.take_along_axis(cum - pop, wj, axis=-1)            # 0-based, inside the word
+    v = jnp.take_along_axis(words, wj, axis=-1)
+    lo, hi = jnp.zeros_like(rank), jnp.full_like(rank, 31)            # smallest b with
+    for _ in range(5):                                                # bits_below(v, b+1) > rank
+        mid = (lo + hi) // 2
+        go = _bits_below(v, mid + 1) <= rank
+        lo = jnp.where(go, mid + 1, lo)
+        hi = jnp.where(go, hi, mid)
+    return jnp.where(j < total[..., None], wj * 32 + lo, n), total
 
 
 def _ball_query_chunk(xyz_t, cx, cy, cz, r2, nsample):
@@ -107,7 +133,9 @@ def ball_query(points: jax.Array, centres: jax.Array, radius: float, nsample: in
     perm = None
     if key is not None:
         perm = jax.random.permutation(key, n).astype(jnp.int32)
-        points = points[perm]
+        # stored once: fused into the distance computation, the gather ran per (centre, point)
+        # pair (2.7x slower ball query in the train step)
+        points = jax.lax.optimization_barrier(points[perm])
     r2 = jnp.asarray(radius, jnp.float32) ** 2
     xyz_t = points.T
     c = min(chunk_size, m)

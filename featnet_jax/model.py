@@ -23,6 +23,7 @@ Implementation notes (no effect on the function computed):
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple, Sequence
 
@@ -93,10 +94,64 @@ class PooledMoments(NamedTuple):
     meansq: jax.Array
 
 
+def _chunk_product(xc, kernel, tc, dtype):
+    """``y (per, P, C_out) = xc (per, P, C_in) @ kernel + tc (per, C_out)`` per group, and the
+    pullback of the product."""
+    per, p, c_in = xc.shape
+    y, pullback = jax.vjp(lambda a, k: matmul(a, k, dtype), xc.reshape(per * p, c_in), kernel)
+    return y.reshape(per, p, -1) + tc[:, None, :], pullback
+
+
+def _chunk_weights(wc, per_row):
+    """(per, P, 1) row weights: ``wc`` itself, or its first column (0/1 per group: padding)."""
+    return (wc if per_row else wc[:, :1])[..., None]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5))
+def _pooled_chunk(xc, kernel, tc, wc, dtype, per_row):
+    """(max (per, C_out), min, sum of w*y (C_out,), sum of w*y^2) of ``y`` =
+    :func:`_chunk_product` of one chunk; ``wc (per, P)`` row weights (``per_row``) or 0/1 per
+    group. Custom gradient: the backward pass recomputes ``y`` (one product, not stored) and
+    forms its cotangent in one pass: ``w (g1 + 2 g2 y)`` plus the max/min cotangents shared
+    equally by tied entries, as ``jnp.max``'s own gradient does."""
+    return _pooled_chunk_fwd(xc, kernel, tc, wc, dtype, per_row)[0]
+
+
+def _pooled_chunk_fwd(xc, kernel, tc, wc, dtype, per_row):
+    y, _ = _chunk_product(xc, kernel, tc, dtype)
+    mx, mn = jnp.max(y, axis=1), jnp.min(y, axis=1)
+    if per_row:
+        s1 = jnp.einsum("gp,gpc->c", wc, y)
+        s2 = jnp.einsum("gp,gpc->c", wc, y * y)
+    else:   # wc is 0/1 per group (padding): weight the per-group sums
+        wg = wc[:, 0]
+        s1 = jnp.einsum("g,gc->c", wg, jnp.sum(y, axis=1))
+        s2 = jnp.einsum("g,gc->c", wg, jnp.sum(y * y, axis=1))
+    return (mx, mn, s1, s2), (xc, kernel, tc, wc, mx, mn)
+
+
+def _pooled_chunk_bwd(dtype, per_row, res, g):
+    xc, kernel, tc, wc, mx, mn = res
+    gmx, gmn, g1, g2 = g
+    y, pullback = _chunk_product(xc, kernel, tc, dtype)
+    at_max = y == mx[:, None, :]
+    at_min = y == mn[:, None, :]
+    share_max = gmx / jnp.sum(at_max, axis=1, dtype=jnp.float32)     # ties share the cotangent
+    share_min = gmn / jnp.sum(at_min, axis=1, dtype=jnp.float32)
+    dy = (_chunk_weights(wc, per_row) * (g1 + 2.0 * g2 * y)
+          + jnp.where(at_max, share_max[:, None, :], 0.0)
+          + jnp.where(at_min, share_min[:, None, :], 0.0))
+    dx, dk = pullback(dy.reshape(-1, dy.shape[-1]))
+    return dx.reshape(xc.shape), dk, jnp.sum(dy, axis=1), jnp.zeros_like(wc)
+
+
+_pooled_chunk.defvjp(_pooled_chunk_fwd, _pooled_chunk_bwd)
+
+
 def _pooled_sums(x, kernel, group_term, weights, chunk_rows, dtype):
-    """(max (G, C_out), min, sum of w*y (C_out,), sum of w*y^2, sum of w) of
-    ``y = x (G, P, C_in) @ kernel (+ group_term (G, C_out))``, chunked; ``weights (G, P)`` or
-    None (every row once)."""
+    """(max (G, C), min, sum of w*y (C,), sum of w*y^2, sum of w) of
+    ``y = x (G, P, C_in) @ kernel (+ group_term (G, C_out))``, chunked (:func:`_pooled_chunk`);
+    ``weights (G, P)`` or None (every row once)."""
     g, p, c_in = x.shape
     c_out = kernel.shape[-1]
     tg = (jnp.zeros((g, c_out), jnp.float32) if group_term is None else group_term)
@@ -113,21 +168,9 @@ def _pooled_sums(x, kernel, group_term, weights, chunk_rows, dtype):
     ws = w.reshape(n_chunks, per, p)
     per_row = weights is not None
 
-    @jax.checkpoint
-    def chunk(xc, tc, wc):
-        y = matmul(xc.reshape(per * p, c_in), kernel, dtype).reshape(per, p, c_out)
-        y = y + tc[:, None, :]
-        if per_row:
-            s1 = jnp.einsum("gp,gpc->c", wc, y)
-            s2 = jnp.einsum("gp,gpc->c", wc, y * y)
-        else:   # wc is 0/1 per group (padding): weight the per-group sums
-            wg = wc[:, 0]
-            s1 = jnp.einsum("g,gc->c", wg, jnp.sum(y, axis=1))
-            s2 = jnp.einsum("g,gc->c", wg, jnp.sum(y * y, axis=1))
-        return jnp.max(y, axis=1), jnp.min(y, axis=1), s1, s2
-
     def body(carry, inp):
-        mx, mn, s1, s2 = chunk(*inp)
+        xc, tc, wc = inp
+        mx, mn, s1, s2 = _pooled_chunk(xc, kernel, tc, wc, dtype, per_row)
         return (carry[0] + s1, carry[1] + s2), (mx, mn)
 
     zero = jnp.zeros((c_out,), jnp.float32)

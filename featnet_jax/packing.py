@@ -84,9 +84,11 @@ class Tiers:
         x = self.rows
         if self.weights is None:
             return jnp.mean(x, axis=0), jnp.mean(jnp.square(x), axis=0)
-        w = self.weights
+        w = self.weights[:, None]
         total = jnp.sum(w)
-        return w @ x / total, w @ (x * x) / total
+        # weighted column sums as reductions: XLA:CPU ran ``w @ x`` (a (1, R) @ (R, C) product)
+        # at ~1 GFLOP/s
+        return jnp.sum(w * x, axis=0) / total, jnp.sum(w * (x * x), axis=0) / total
 
     def pool(self, use_max: jax.Array | None = None) -> jax.Array:
         """Max over each cluster's slots -> ``(G, C)`` in tier order; where ``use_max (C,)`` is

@@ -30,12 +30,17 @@ def farthest_point_sample(points: jax.Array, k: int) -> jax.Array:
         raise ValueError(f"farthest_point_sample: points must be (N, 3), got {points.shape}")
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
     n = points.shape[0]
+    iota = jnp.arange(n, dtype=jnp.int32)
 
     def body(i, carry):
         min_d2, idx, last = carry
         d2 = (x - x[last]) ** 2 + (y - y[last]) ** 2 + (z - z[last]) ** 2
         min_d2 = jnp.minimum(min_d2, d2)
-        nxt = jnp.argmax(min_d2).astype(jnp.int32)
+        # argmax as two plain reductions (max, then the lowest index holding it): XLA:CPU
+        # vectorises these, not the (value, index) pair reduction of argmax (18 clouds x 4,096
+        # points x 511 steps: 94 vs 144 ms)
+        top = jnp.max(min_d2)
+        nxt = jnp.min(jnp.where(min_d2 == top, iota, n)).astype(jnp.int32)
         return min_d2, idx.at[i].set(nxt), nxt
 
     init = (jnp.full((n,), jnp.inf, jnp.float32), jnp.zeros((k,), jnp.int32), jnp.int32(0))

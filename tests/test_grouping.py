@@ -118,9 +118,9 @@ def test_ball_query_memory_bounded():
 
 
 @pytest.mark.parametrize("shape, k, density", [
-    ((3, 4, 256), 64, 0.1),     # pieces of 64; some rows with fewer than k
+    ((3, 4, 256), 64, 0.1),     # words of 32; some rows with fewer than k
     ((7, 1280), 64, 0.3),       # the ball query's capacity
-    ((5, 100), 16, 0.5),        # length not a multiple of the piece
+    ((5, 100), 16, 0.5),        # length not a multiple of the word
     ((6, 192), 200, 0.9),       # k > L
 ])
 def test_first_true_matches_numpy(shape, k, density):

@@ -90,6 +90,38 @@ def test_pooled_dense_matches_direct_computation(chunk_rows):
         np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("weighted", [False, True])
+def test_pooled_dense_gradient_shares_tied_maxima(weighted):
+    """Rows repeated inside a group (the dense layout's copies of a cluster's first point) tie at
+    the max and min: their cotangent is shared equally, as jnp.max's own gradient does."""
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(4, 8, 3)).astype(np.float32)
+    x[:, 3:] = x[:, :1]                                   # slots 3.. copy slot 0
+    x[1] = x[1, :1]                                       # a group of one point, 8 copies
+    x = jnp.asarray(x)
+    w = jnp.asarray(rng.normal(size=(3, 5)), jnp.float32)
+    rw = jnp.asarray(rng.uniform(0.5, 2.0, size=(4, 8)), jnp.float32) if weighted else None
+
+    def ref(x, w):
+        y = x @ w
+        r = jnp.ones((4, 8)) if rw is None else rw
+        m1 = jnp.einsum("gp,gpc->c", r, y) / jnp.sum(r)
+        m2 = jnp.einsum("gp,gpc->c", r, y * y) / jnp.sum(r)
+        return jnp.max(y, -2), jnp.min(y, -2), m1, m2
+
+    def scalar(outs):
+        mx, mn, m1, m2 = outs
+        return jnp.sum(jnp.cos(mx)) + jnp.sum(mn ** 3) + jnp.sum(m1 * 2.0) + jnp.sum(m2 ** 2)
+
+    for g, r in zip(pooled_dense(x, w, chunk_rows=16, weights=rw), ref(x, w)):
+        np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-5)
+    got = jax.jit(jax.grad(lambda a, b: scalar(pooled_dense(a, b, chunk_rows=16, weights=rw)),
+                           argnums=(0, 1)))(x, w)
+    want = jax.grad(lambda a, b: scalar(ref(a, b)), argnums=(0, 1))(x, w)
+    for g, r in zip(got, want):
+        np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-5)
+
+
 def test_train_mode_chunking_does_not_change_the_step():
     """The chunked widest layers give the same outputs and batch statistics for any chunk."""
     x = jax.random.normal(jax.random.PRNGKey(4), (2, 6, CFG.nsample, 3))
