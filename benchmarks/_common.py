@@ -11,6 +11,14 @@ import jax
 import jax.numpy as jnp
 
 
+def use_allocator(default: bool) -> bool:
+    """Retain freed memory as the entry points do (featnet_jax/allocator.py) unless ``default``;
+    call before any JAX work. Returns whether it is retained."""
+    from featnet_jax import allocator
+
+    return False if default else allocator.retain_freed_memory()
+
+
 def block(x: Any) -> Any:
     """Wait for every array in a pytree."""
     return jax.block_until_ready(x)

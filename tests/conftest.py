@@ -7,6 +7,10 @@ import pytest
 
 from _cli import CACHE, random_variables
 
+from featnet_jax import allocator
+
+allocator.retain_freed_memory()   # as the entry points do; before any test runs JAX
+
 
 @pytest.fixture(scope="session", autouse=True)
 def compilation_cache(tmp_path_factory):
