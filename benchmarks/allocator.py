@@ -56,47 +56,31 @@ def child(workload: str, mode: str, runs: int) -> None:
 
 
 def train_workload():
-    """The packed float32 train step of benchmarks/train_step.py (tiers planned on batches of
-    other seeds)."""
-    import jax
+    """The packed float32 train step of benchmarks/train_step.py: its synthetic batch, tiers
+    planned on two batches of other seeds with the training config's packing step and margin."""
     import numpy as np
-    import optax
 
+    import configs
     from featnet_jax.config import FeatNetConfig
-    from featnet_jax.packing import plan_tiers
-    from featnet_jax.training import batch_cluster_counts, create_train_state, make_train_step
-    from train_step import synthetic_batch
+    from train_step import compile_step, plan_sample_tiers, synthetic_batch
 
     cfg = FeatNetConfig()
+    packing = configs.get_config("oxford").packing
+    samples = [synthetic_batch(np.random.default_rng(s), 6, 4096) for s in (1, 2)]
+    tiers = plan_sample_tiers(cfg, samples, False, packing.step, packing.margin)
     batch = synthetic_batch(np.random.default_rng(0), 6, 4096)
-    counts = np.stack([np.asarray(batch_cluster_counts(
-        synthetic_batch(np.random.default_rng(s), 6, 4096), jax.random.PRNGKey(s), cfg,
-        False)).ravel() for s in (1, 2)])
-    tiers = plan_tiers(counts, cfg.nsample, 8, 0.02)
-    state = {"s": create_train_state(jax.random.PRNGKey(0), cfg, optax.adam(1e-5))}
-    key = jax.random.PRNGKey(1)
-    step = make_train_step(cfg, "full", "weak", tiers=tiers).lower(
-        state["s"], batch, key).compile()
-
-    def run():
-        state["s"], m = step(state["s"], batch, key)
-        return m
-
-    return run
+    return compile_step(cfg, "full", "weak", batch, tiers)["run"]
 
 
 def inference_workload():
-    """detect_and_describe (float32) on the Oxford example cloud, or None when it is absent."""
+    """detect_and_describe (float32) on the Oxford example cloud, as benchmarks/inference.py."""
     import jax.numpy as jnp
-    import numpy as np
 
     from featnet_jax.config import FeatNetConfig
     from featnet_jax.inference import detect_and_describe
-    from inference import CLOUD, get_variables
+    from inference import get_variables, load_cloud
 
-    if not os.path.exists(CLOUD):
-        return None
-    points = np.fromfile(CLOUD, np.float32).reshape(-1, 6)[:, :3].copy()
+    points = load_cloud()
     variables, config, _ = get_variables(FeatNetConfig(), points)
     pts = jnp.asarray(points)
     return lambda: detect_and_describe(variables, pts, config=config)

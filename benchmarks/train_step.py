@@ -74,6 +74,15 @@ def synthetic_batch(rng: np.random.Generator, b: int, n: int) -> dict[str, np.nd
             "has_pose": np.ones(b, bool)}
 
 
+def plan_sample_tiers(cfg: FeatNetConfig, samples, use_pose: bool, step: int,
+                      margin: float) -> tuple:
+    """Tier sizes planned on the cluster counts of ``samples`` (batches other than the timed
+    one, with keys 0, 1, ...), as the train loop plans them on a phase's first batches."""
+    counts = np.stack([np.asarray(batch_cluster_counts(
+        sb, jax.random.PRNGKey(s), cfg, use_pose)).ravel() for s, sb in enumerate(samples)])
+    return plan_tiers(counts, cfg.nsample, step, margin)
+
+
 def layout_batches(dataset: str, data_dir: str, b: int, n: int):
     """``batch_at(step)`` of the train loop's full-phase pipeline on a training layout."""
     from featnet_jax import train_loop
@@ -192,9 +201,7 @@ def main() -> None:
     use_pose = "pose" in args.loss
     tiers, frac, counts = None, 1.0, None
     if "packed" in layouts:   # planned on other batches, as the train loop does
-        sample_counts = np.stack([np.asarray(batch_cluster_counts(
-            sb, jax.random.PRNGKey(s), cfg, use_pose)).ravel() for s, sb in enumerate(samples)])
-        tiers = plan_tiers(sample_counts, cfg.nsample, args.pack_step, args.pack_margin)
+        tiers = plan_sample_tiers(cfg, samples, use_pose, args.pack_step, args.pack_margin)
         frac = dense_fraction(tiers, cfg.nsample)
         counts = np.asarray(batch_cluster_counts(batch, jax.random.PRNGKey(1), cfg, use_pose))
     variants = {}
