@@ -9,9 +9,10 @@ and the kernel zero-fills them one 4 KiB page fault at a time. The packed paper-
 train step took ~248,000 minor page faults (~1 GB of fresh pages) every step.
 
 :func:`retain_freed_memory` tells glibc (``mallopt``) to use one arena, to serve every block from
-its heap and never to trim it, so a step's buffers reuse pages that are already mapped:
-once the heap has grown to the step's needs (the first few steps), 0 page faults a step and 0.87x the train step's time (``python benchmarks/allocator.py``, each
-mode in processes of its own, alternating). The process keeps the memory of its largest step
+its heap and never to trim it, so a step's buffers reuse pages that are already mapped: once
+the heap has grown to the step's needs (the first few steps), 0 page faults a step and 0.87x
+the train step's time (``python benchmarks/allocator.py``, each mode in processes of its own,
+alternating). The process keeps the memory of its largest step
 (which it needed anyway); results are bit-identical. The command-line entry points call it at
 start-up (``--retain_freed_memory``, default on); library users may call it once, first thing.
 On a C library other than glibc it does nothing and returns False.
