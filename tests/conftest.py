@@ -5,9 +5,11 @@ import os
 
 import pytest
 
-from _cli import CACHE, random_variables
+from _cli import CACHE, random_variables, xla_flags
 
-from featnet_jax import allocator
+os.environ["XLA_FLAGS"] = xla_flags()   # before JAX starts (featnet_jax imports it)
+
+from featnet_jax import allocator  # noqa: E402
 
 allocator.retain_freed_memory()   # as the entry points do; before any test runs JAX
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from _cli import EXAMPLE, run_cli
+from _cli import EXAMPLE, run_cli, xla_flags
 
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory):
@@ -30,7 +30,7 @@ def test_extract_folder_two_devices(checkpoint, folder, tmp_path):
     out = tmp_path / "feat"
     r = run_cli("extract", f"--data_dir={d}", f"--output_dir={out}", f"--checkpoint={checkpoint}",
                 "--max_keypoints=64", "--progress=false",
-                env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+                env={"XLA_FLAGS": xla_flags(2)})
     assert r.returncode == 0, r.stderr
     assert "2 device(s)" in r.stdout
     for name, pts in clouds.items():

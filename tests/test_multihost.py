@@ -17,7 +17,7 @@ from featnet_jax.checkpointing import restore_variables
 
 sys.path.insert(0, str(Path(__file__).parent))
 import _layouts  # noqa: E402
-from _cli import CACHE, REPO  # noqa: E402
+from _cli import CACHE, REPO, xla_flags  # noqa: E402
 
 # the full phase only (a multi-host run of both phases differs in nothing but one more compile;
 # the phase hand-over is tested in one process, tests/test_train_loop.py): global steps 3..6
@@ -38,7 +38,7 @@ def _cmd(data_dir, workdir, *extra):
 
 def _env(devices: int):
     # CACHE: the test session's compilation cache (the restarted run reuses the first's compiles)
-    return dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+    return dict(os.environ, XLA_FLAGS=xla_flags(devices),
                 JAX_PLATFORMS="cpu", **CACHE)
 
 

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from _cli import xla_flags
+
 ROOT = Path(__file__).resolve().parents[1]
 
 SCRIPT = textwrap.dedent(r"""
@@ -69,7 +71,7 @@ SCRIPT = textwrap.dedent(r"""
 
 @pytest.mark.slow
 def test_eight_devices_equal_one():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8",
+    env = dict(os.environ, XLA_FLAGS=xla_flags(8),
                JAX_PLATFORMS="cpu")
     proc = subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=600)
