@@ -19,6 +19,32 @@ def use_allocator(default: bool) -> bool:
     return False if default else allocator.retain_freed_memory()
 
 
+def use_emitters(fusion: bool) -> bool:
+    """Compile with XLA:CPU's loop emitters as the entry points do (featnet_jax/xla_options.py)
+    unless ``fusion`` (XLA's default fusion emitters); call before any JAX work. Returns whether
+    the loop emitters are used."""
+    from featnet_jax import xla_options
+
+    return xla_options.use_loop_emitters(not fusion)
+
+
+def add_process_flags(ap) -> None:
+    """``--default-allocator`` and ``--fusion-emitters``: the process settings of the entry
+    points, switched off for comparison (benchmarks/allocator.py and emitters.py compare them)."""
+    ap.add_argument("--default-allocator", action="store_true",
+                    help="keep glibc's default allocator behaviour (the entry points retain freed "
+                         "memory: featnet_jax/allocator.py, benchmarks/allocator.py)")
+    ap.add_argument("--fusion-emitters", action="store_true",
+                    help="compile with XLA:CPU's default fusion emitters (the entry points use "
+                         "the loop emitters: featnet_jax/xla_options.py, benchmarks/emitters.py)")
+
+
+def use_process_flags(args) -> dict[str, bool]:
+    """Apply :func:`add_process_flags`' flags; the settings for the JSON line."""
+    return {"retained_freed_memory": use_allocator(args.default_allocator),
+            "loop_emitters": use_emitters(args.fusion_emitters)}
+
+
 def block(x: Any) -> Any:
     """Wait for every array in a pytree."""
     return jax.block_until_ready(x)

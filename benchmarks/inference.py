@@ -103,11 +103,9 @@ def main(argv=None) -> None:
     ap.add_argument("--chunk-size", type=int, default=FeatNetConfig().chunk_size)
     ap.add_argument("--dtypes", default="float32,bfloat16",
                     help="comma-separated matmul_dtype values to time, side by side")
-    ap.add_argument("--default-allocator", action="store_true",
-                    help="keep glibc's default allocator behaviour (the entry points retain freed "
-                         "memory: featnet_jax/allocator.py, benchmarks/allocator.py)")
+    _common.add_process_flags(ap)
     args = ap.parse_args(argv)
-    retained = _common.use_allocator(args.default_allocator)
+    settings = _common.use_process_flags(args)
     dtypes = [d for d in args.dtypes.split(",") if d]
 
     points = load_cloud()
@@ -154,13 +152,16 @@ def main(argv=None) -> None:
         print(f"  bfloat16 / float32 time  {rows['bfloat16']['t']['median_s'] / rows['float32']['t']['median_s']:8.2f}")
     if o3d_s is not None:
         print(f"  Open3D normals + ISS + FPFH (r = 2 m)  {o3d_s:8.3f} s")
-    print(f"  freed memory {'retained (as the entry points)' if retained else 'glibc default'}")
+    memory = "retained" if settings["retained_freed_memory"] else "glibc default"
+    emitters = "loop" if settings["loop_emitters"] else "fusion"
+    print(f"  freed memory {memory}; XLA:CPU {emitters} emitters (the entry points: retained, "
+          f"loop)")
     print(f"  load average (1 min) before {load_before:.2f}, after {load_after:.2f} "
           f"on {os.cpu_count()} CPUs; jax {jax.__version__} on {jax.devices()[0].platform}")
     out = {"gflop": round(flops / 1e9, 2), "num_points": len(points),
            "open3d_s": None if o3d_s is None else round(o3d_s, 4),
            "load1_before": load_before, "load1_after": load_after, "weights": wsrc,
-           "retained_freed_memory": retained}
+           **settings}
     for dt, r in rows.items():
         pre = "" if dt == "float32" else "bf16_"
         t = r["t"]

@@ -26,8 +26,8 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 import configs  # noqa: E402
-from _common import (gemm_gflops, machine_load, matmul_peak_gflops, print_json,  # noqa: E402
-                     use_allocator)
+from _common import (add_process_flags, gemm_gflops, machine_load,  # noqa: E402
+                     matmul_peak_gflops, print_json, use_process_flags)
 from featnet_jax.config import FeatNetConfig  # noqa: E402
 from featnet_jax.errors import UserError  # noqa: E402
 from featnet_jax.packing import dense_fraction, plan_tiers  # noqa: E402
@@ -162,11 +162,9 @@ def main() -> None:
                          "full phase): tiers planned on its batches 0-3, batch 4 timed; default: "
                          "built-in synthetic road-like clouds")
     ap.add_argument("--dataset", default="synthetic", help="reader of --data_dir")
-    ap.add_argument("--default-allocator", action="store_true",
-                    help="keep glibc's default allocator behaviour (the entry points retain freed "
-                         "memory: featnet_jax/allocator.py, benchmarks/allocator.py)")
+    add_process_flags(ap)
     args = ap.parse_args()
-    retained = use_allocator(args.default_allocator)
+    settings = use_process_flags(args)
     dtypes = [d for d in args.dtypes.split(",") if d]
     layouts = [x for x in args.layouts.split(",") if x]
     if args.runs < 1 or args.batch < 1 or args.points < 1:
@@ -219,7 +217,7 @@ def main() -> None:
         "layer_gemm_gflops": layer_rate, "floor_at_layer_rate_s": gflop / layer_rate,
         "load1_before": load_before["load1"], "load1_after": load_after["load1"],
         "cpus": load_before["cpus"], "target_s": 1.2, "data": args.data_dir or "built-in",
-        "retained_freed_memory": retained,
+        **settings,
     }
     if tiers is not None:
         figures.update(packed_tiers=[list(t) for t in tiers], packed_rows_fraction=frac,
@@ -270,7 +268,10 @@ def main() -> None:
           f"one ({rows} x {cfg.detector_mlp[-2]}) @ ({cfg.detector_mlp[-2]} x "
           f"{cfg.detector_mlp[-1]}) product -> {gflop / layer_rate:.2f} s for the step's FLOPs "
           f"at that rate")
-    print(f"  freed memory     {'retained (as the entry points)' if retained else 'glibc default'}")
+    memory = "retained" if settings["retained_freed_memory"] else "glibc default"
+    emitters = "loop" if settings["loop_emitters"] else "fusion"
+    print(f"  freed memory {memory}; XLA:CPU {emitters} emitters (the entry points: retained, "
+          f"loop)")
     print(f"  load average     {load_before['load1']:.2f} -> {load_after['load1']:.2f} on "
           f"{load_before['cpus']} CPUs (other processes distort timings)")
     print_json(figures)

@@ -10,7 +10,7 @@ from typing import Callable
 
 from absl import app, flags
 
-from featnet_jax import allocator
+from featnet_jax import allocator, xla_options
 from featnet_jax.errors import UserError
 
 flags.DEFINE_string(
@@ -25,6 +25,11 @@ flags.DEFINE_bool(
     "Keep freed memory in the process (glibc mallopt, featnet_jax/allocator.py): XLA's large "
     "temporary buffers then reuse mapped pages instead of page-faulting fresh ones every step "
     "(benchmarks/allocator.py measures the gain). Results are identical either way.")
+flags.DEFINE_bool(
+    "xla_loop_emitters", True,
+    "Compile with XLA:CPU's loop emitters (--xla_cpu_use_fusion_emitters=false, "
+    "featnet_jax/xla_options.py): the train step compiles ~1/3 faster and runs ~0.8x the time "
+    "of XLA's default fusion emitters here. An XLA_FLAGS value of that flag takes precedence.")
 
 
 def _cpu_fingerprint() -> str:
@@ -72,12 +77,14 @@ def enable_compilation_cache(path: str | None) -> str | None:
 def run_main(main: Callable[[list[str]], int | None]) -> None:
     """``absl.app.run`` that turns a :class:`UserError` into one line on stderr and exit code 2,
     with the persistent compilation cache of ``--compilation_cache`` switched on first (and
-    freed memory retained, ``--retain_freed_memory``)."""
+    freed memory retained, ``--retain_freed_memory``, and XLA:CPU's loop emitters chosen,
+    ``--xla_loop_emitters``, before any JAX computation)."""
 
     def wrapped(argv: list[str]) -> int | None:
         try:
             if flags.FLAGS.retain_freed_memory:
                 allocator.retain_freed_memory()
+            xla_options.use_loop_emitters(flags.FLAGS.xla_loop_emitters)
             enable_compilation_cache(flags.FLAGS.compilation_cache)
             return main(argv)
         except UserError as e:

@@ -11,21 +11,13 @@ REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO.parent / "shared" / "data" / "3dfeatnet_example"
 CACHE: dict[str, str] = {}
 
-#: XLA:CPU flags of the test session (set in conftest.py before JAX starts; subprocesses inherit
-#: them): the loop emitters instead of the newer fusion emitters compile a train step ~35 % faster
-#: (11.8 -> 7.3 s for tests/test_mixed_precision.py's), and compiling is most of the suite's time
-TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
 
-
-def xla_flags(devices: int | None = None) -> str:
-    """``XLA_FLAGS`` for a test process: the caller's, the test flags, and ``devices`` host
-    devices when given (``--xla_force_host_platform_device_count``)."""
-    base = [f for f in os.environ.get("XLA_FLAGS", "").split()
-            if not f.startswith("--xla_force_host_platform_device_count")]
-    flags = base + [f for f in TEST_XLA_FLAGS.split() if f not in base]
-    if devices is not None:
-        flags.append(f"--xla_force_host_platform_device_count={devices}")
-    return " ".join(flags)
+def xla_flags(devices: int) -> str:
+    """``XLA_FLAGS`` for a subprocess with ``devices`` host devices: the test session's flags
+    (XLA:CPU's loop emitters, conftest.py) with ``--xla_force_host_platform_device_count``."""
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
+             if not f.startswith("--xla_force_host_platform_device_count")]
+    return " ".join(flags + [f"--xla_force_host_platform_device_count={devices}"])
 
 
 def run_cli(module: str, *args: str, env: dict | None = None) -> subprocess.CompletedProcess:
