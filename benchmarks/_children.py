@@ -10,6 +10,7 @@ benchmarks/allocator.py and benchmarks/emitters.py.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import resource
@@ -140,3 +141,40 @@ def report(workload: str, res: dict, base: str, new: str, rounds: int, runs: int
                                               / statistics.median(res[base]["first_s"]))
         print(f"  {new} / {base} set-up + compile + first call "
               f"{figures[f'{workload}_first_ratio']:.2f}")
+
+
+def main(doc: str, script: str, benchmark: str, modes: tuple[str, str],
+         child: Callable[[str, str, int], None], share_cache: bool,
+         check: Callable[[], str | None] = lambda: None) -> None:
+    """The command line of a two-mode comparison (``--runs``, ``--rounds``, ``--no-train``,
+    ``--no-inference``; the hidden ``--child WORKLOAD MODE`` runs ``child``): each workload
+    alternated over ``modes`` (base, new), reported, then one JSON line. ``check()``: why the
+    comparison cannot run here, or None. ``share_cache``: see :func:`alternate`; without it the
+    first calls (compiles) are reported too."""
+    from _common import machine_load, print_json
+
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=5, help="timed calls per child process")
+    ap.add_argument("--rounds", type=int, default=2, help="child processes per mode")
+    ap.add_argument("--no-train", action="store_true", help="skip the train step")
+    ap.add_argument("--no-inference", action="store_true", help="skip detect_and_describe")
+    ap.add_argument("--child", nargs=2, metavar=("WORKLOAD", "MODE"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.runs < 1 or args.rounds < 1:
+        ap.error("--runs and --rounds must be positive")
+    if args.child:
+        return child(args.child[0], args.child[1], args.runs)
+    why = check()
+    if why:
+        sys.exit(f"{os.path.basename(script)}: {why}")
+    load0 = machine_load()
+    figures = {"benchmark": benchmark, "runs": args.runs, "rounds": args.rounds,
+               "cpus": load0["cpus"], "load1_before": load0["load1"]}
+    for name in workloads(args.no_train, args.no_inference):
+        res = alternate(script, name, modes, args.runs, args.rounds, share_cache=share_cache)
+        report(name, res, modes[0], modes[1], args.rounds, args.runs, figures,
+               first_is_compile=not share_cache)
+    figures["load1_after"] = machine_load()["load1"]
+    print(f"load average {load0['load1']:.2f} -> {figures['load1_after']:.2f} on {load0['cpus']} "
+          f"CPUs (other processes distort timings)")
+    print_json(figures)

@@ -14,7 +14,6 @@ the ratio retained / default. The last line is one JSON object.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
@@ -23,7 +22,6 @@ sys.path.insert(0, os.path.dirname(_HERE))  # the repo
 sys.path.insert(0, _HERE)
 
 import _children  # noqa: E402
-from _common import machine_load, print_json  # noqa: E402
 from featnet_jax import allocator, xla_options  # noqa: E402
 
 MODES = ("default", "retained")
@@ -37,34 +35,12 @@ def child(workload: str, mode: str, runs: int) -> None:
     _children.measure(_children.WORKLOADS[workload], runs)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", type=int, default=5, help="timed calls per child process")
-    ap.add_argument("--rounds", type=int, default=2, help="child processes per mode")
-    ap.add_argument("--no-train", action="store_true", help="skip the train step")
-    ap.add_argument("--no-inference", action="store_true", help="skip detect_and_describe")
-    ap.add_argument("--child", nargs=2, metavar=("WORKLOAD", "MODE"), help=argparse.SUPPRESS)
-    args = ap.parse_args()
-    if args.runs < 1 or args.rounds < 1:
-        ap.error("--runs and --rounds must be positive")
-    if args.child:
-        return child(args.child[0], args.child[1], args.runs)
+def check() -> str | None:
     if not allocator.retain_freed_memory(False):
-        sys.exit("benchmarks/allocator.py: this C library has no mallopt (not glibc): "
-                 "retain_freed_memory does nothing here")
-    load0 = machine_load()
-    figures = {"benchmark": "allocator", "runs": args.runs, "rounds": args.rounds,
-               "cpus": load0["cpus"], "load1_before": load0["load1"]}
-    for name in _children.workloads(args.no_train, args.no_inference):
-        res = _children.alternate(os.path.abspath(__file__), name, MODES, args.runs, args.rounds,
-                                  share_cache=True)
-        _children.report(name, res, "default", "retained", args.rounds, args.runs, figures,
-                         first_is_compile=False)
-    figures["load1_after"] = machine_load()["load1"]
-    print(f"load average {load0['load1']:.2f} -> {figures['load1_after']:.2f} on {load0['cpus']} "
-          f"CPUs (other processes distort timings)")
-    print_json(figures)
+        return "this C library has no mallopt (not glibc): retain_freed_memory does nothing here"
+    return None
 
 
 if __name__ == "__main__":
-    main()
+    _children.main(__doc__, os.path.abspath(__file__), "allocator", MODES, child,
+                   share_cache=True, check=check)

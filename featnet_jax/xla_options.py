@@ -3,12 +3,13 @@
 XLA:CPU turns each fusion of element-wise and reduction ops into machine code with one of two
 emitters: the newer MLIR *fusion emitters* (its default) or the older *loop emitters*
 (``--xla_cpu_use_fusion_emitters=false``). On this project's programs the loop emitters compile
-faster and the code runs as fast or faster (same machine, alternating runs; BUILD_NOTES.md):
+faster and the code runs faster (``python benchmarks/emitters.py``: each in child processes of
+their own, alternating, on a 2-core Xeon without AVX512-BF16; BUILD_NOTES.md, ninth session):
 
-- the packed paper-configuration train step: compile 50 -> 34 s, step 4.69 -> 3.69 s (0.79x),
-  ``python benchmarks/train_step.py --layouts packed`` with and without ``--fusion-emitters``;
-- ``detect_and_describe`` on the 16,384-point example cloud: compile 11.8 -> 8.3 s, the call
-  within noise (1.99 vs 1.79 s);
+- the packed paper-configuration train step: 0.78-0.83x the time a step (4.74 -> 3.70 s),
+  0.74x the set-up and compile (59 -> 44 s);
+- ``detect_and_describe`` on the 16,384-point example cloud: 0.86x the time (1.90 -> 1.62 s),
+  0.71x the compile (13.6 -> 9.7 s);
 - the test suite: 16:55 -> 12:13 (compiling is most of its time).
 
 XLA reads ``XLA_FLAGS`` once, when the first backend starts, so :func:`use_loop_emitters` must run
