@@ -17,6 +17,7 @@ step falls back to the dense layout when it does not).
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import Sequence
 
@@ -59,11 +60,8 @@ class Tiers:
     def parts(self, rows: jax.Array | None = None) -> list[jax.Array]:
         """``rows (R, ...)`` (default: this tiers' rows) cut into ``(n_t, cap_t, ...)`` views."""
         rows = self.rows if rows is None else rows
-        out, start = [], 0
-        for cap, n in self.sizes:
-            out.append(rows[start:start + n * cap].reshape((n, cap) + rows.shape[1:]))
-            start += n * cap
-        return out
+        pieces = cut_rows(rows, tuple(n * cap for cap, n in self.sizes))
+        return [p.reshape((n, cap) + rows.shape[1:]) for p, (cap, n) in zip(pieces, self.sizes)]
 
     def split(self, per_cluster: jax.Array) -> list[jax.Array]:
         """``per_cluster (G, ...)`` in tier order -> one ``(n_t, ...)`` slice per tier."""
@@ -98,6 +96,32 @@ class Tiers:
             mx = jnp.max(p, axis=-2)
             out.append(mx if use_max is None else jnp.where(use_max, mx, jnp.min(p, axis=-2)))
         return jnp.concatenate(out)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
+def cut_rows(rows: jax.Array, lengths: tuple[int, ...]) -> tuple[jax.Array, ...]:
+    """``rows (R, ...)`` cut into consecutive pieces of ``lengths`` rows (static, summing to R).
+
+    Same as slicing; the gradient concatenates the pieces' cotangents in one pass. (Slices'
+    own transposes pad each cotangent to R rows and add them: with a tier's several uses, XLA:CPU
+    fused ~28 padded operands into one pass that tested every operand for every element.)
+    """
+    out, start = [], 0
+    for n in lengths:
+        out.append(jax.lax.slice_in_dim(rows, start, start + n, axis=0))
+        start += n
+    return tuple(out)
+
+
+def _cut_rows_fwd(rows, lengths):
+    return cut_rows(rows, lengths), None
+
+
+def _cut_rows_bwd(lengths, _, cotangents):
+    return (jnp.concatenate(cotangents, axis=0),)
+
+
+cut_rows.defvjp(_cut_rows_fwd, _cut_rows_bwd)
 
 
 def slot_weights(counts: jax.Array, capacity: int, nsample: int) -> jax.Array:

@@ -10,8 +10,8 @@ import pytest
 
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.model import FeatNet
-from featnet_jax.packing import (check_sizes, dense_fraction, pack_clusters, plan_tiers,
-                                 slot_weights, unpack)
+from featnet_jax.packing import (check_sizes, cut_rows, dense_fraction, pack_clusters,
+                                 plan_tiers, slot_weights, unpack)
 from featnet_jax.training import (batch_cluster_counts, create_train_state, make_train_step)
 from tests.test_training import _batch
 
@@ -84,6 +84,25 @@ def test_pack_reports_a_batch_that_does_not_fit_and_works_under_vmap():
     assert rows.shape == (2, 24 * NS, 3)
     np.testing.assert_array_equal(np.asarray(rows[1]),
                                   pack_clusters(batch[1], cnts[1], ((NS, 24),))[0].rows)
+
+
+def test_cut_rows_equals_slicing_values_and_gradients_under_jit_and_vmap():
+    """cut_rows: the pieces are the slices; its concatenating gradient equals slicing's."""
+    rows = jax.random.normal(jax.random.PRNGKey(7), (4, 12, 3))          # vmap over axis 0
+    lengths = (5, 4, 3)
+    w = [jax.random.normal(jax.random.PRNGKey(8 + i), (n, 3)) for i, n in enumerate(lengths)]
+
+    def by_slices(r):
+        return (r[:5], r[5:9], r[9:])
+
+    def scalar(cut):
+        return lambda r: sum(jnp.sum(jnp.sin(p) * wi) for p, wi in zip(cut(r), w))
+
+    for a, b in zip(cut_rows(rows[0], lengths), by_slices(rows[0])):
+        np.testing.assert_array_equal(a, b)
+    got = jax.jit(jax.vmap(jax.grad(scalar(lambda r: cut_rows(r, lengths)))))(rows)
+    want = jax.vmap(jax.grad(scalar(by_slices)))(rows)
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
 
 
 def test_slot_weights():
