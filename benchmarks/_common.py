@@ -45,6 +45,13 @@ def use_process_flags(args) -> dict[str, bool]:
             "loop_emitters": use_emitters(args.fusion_emitters)}
 
 
+def describe_process_flags(settings: dict[str, bool]) -> str:
+    """One report line for :func:`use_process_flags`' settings, beside the entry points' own."""
+    memory = "retained" if settings["retained_freed_memory"] else "glibc default"
+    emitters = "loop" if settings["loop_emitters"] else "fusion"
+    return f"freed memory {memory}; XLA:CPU {emitters} emitters (the entry points: retained, loop)"
+
+
 def block(x: Any) -> Any:
     """Wait for every array in a pytree."""
     return jax.block_until_ready(x)

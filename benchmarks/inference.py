@@ -152,10 +152,7 @@ def main(argv=None) -> None:
         print(f"  bfloat16 / float32 time  {rows['bfloat16']['t']['median_s'] / rows['float32']['t']['median_s']:8.2f}")
     if o3d_s is not None:
         print(f"  Open3D normals + ISS + FPFH (r = 2 m)  {o3d_s:8.3f} s")
-    memory = "retained" if settings["retained_freed_memory"] else "glibc default"
-    emitters = "loop" if settings["loop_emitters"] else "fusion"
-    print(f"  freed memory {memory}; XLA:CPU {emitters} emitters (the entry points: retained, "
-          f"loop)")
+    print(f"  {_common.describe_process_flags(settings)}")
     print(f"  load average (1 min) before {load_before:.2f}, after {load_after:.2f} "
           f"on {os.cpu_count()} CPUs; jax {jax.__version__} on {jax.devices()[0].platform}")
     out = {"gflop": round(flops / 1e9, 2), "num_points": len(points),

@@ -26,8 +26,8 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 import configs  # noqa: E402
-from _common import (add_process_flags, gemm_gflops, machine_load,  # noqa: E402
-                     matmul_peak_gflops, print_json, use_process_flags)
+from _common import (add_process_flags, describe_process_flags, gemm_gflops,  # noqa: E402
+                     machine_load, matmul_peak_gflops, print_json, use_process_flags)
 from featnet_jax.config import FeatNetConfig  # noqa: E402
 from featnet_jax.errors import UserError  # noqa: E402
 from featnet_jax.packing import dense_fraction, plan_tiers  # noqa: E402
@@ -268,10 +268,7 @@ def main() -> None:
           f"one ({rows} x {cfg.detector_mlp[-2]}) @ ({cfg.detector_mlp[-2]} x "
           f"{cfg.detector_mlp[-1]}) product -> {gflop / layer_rate:.2f} s for the step's FLOPs "
           f"at that rate")
-    memory = "retained" if settings["retained_freed_memory"] else "glibc default"
-    emitters = "loop" if settings["loop_emitters"] else "fusion"
-    print(f"  freed memory {memory}; XLA:CPU {emitters} emitters (the entry points: retained, "
-          f"loop)")
+    print(f"  {describe_process_flags(settings)}")
     print(f"  load average     {load_before['load1']:.2f} -> {load_after['load1']:.2f} on "
           f"{load_before['cpus']} CPUs (other processes distort timings)")
     print_json(figures)
