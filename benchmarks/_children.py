@@ -4,9 +4,8 @@ A setting that a process reads once (glibc's allocator parameters, XLA's flags) 
 switched within one run, so each mode runs in a fresh child process, started alternately
 (``a, b, a, b`` for two rounds: drifts of the machine's speed hit both alike). Each child calls
 its workload once (set-up, compiling and the first call: timed together as ``first_s``), then
-times ``runs`` calls and counts the
-minor page faults of each (``getrusage``: a count, insensitive to the machine's load). Used by
-benchmarks/allocator.py and benchmarks/emitters.py.
+times ``runs`` calls and counts the minor page faults of each (``getrusage``: a count,
+insensitive to the machine's load). Used by benchmarks/allocator.py and benchmarks/emitters.py.
 """
 from __future__ import annotations
 

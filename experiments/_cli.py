@@ -28,7 +28,7 @@ flags.DEFINE_bool(
 flags.DEFINE_bool(
     "xla_loop_emitters", True,
     "Compile with XLA:CPU's loop emitters (--xla_cpu_use_fusion_emitters=false, "
-    "featnet_jax/xla_options.py): the train step compiles ~1/3 faster and runs ~0.8x the time "
+    "featnet_jax/xla_options.py): the train step compiles in ~0.75x and runs in ~0.8x the time "
     "of XLA's default fusion emitters here. An XLA_FLAGS value of that flag takes precedence.")
 
 
