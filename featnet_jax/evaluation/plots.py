@@ -5,6 +5,7 @@ Every function writes one image file and returns its path; nothing is shown on s
 """
 from __future__ import annotations
 
+import json
 import os
 from typing import Mapping, Sequence
 
@@ -162,4 +163,57 @@ def plot_attention(points: np.ndarray, attention: np.ndarray, path: str | os.Pat
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
     fig.suptitle(title)
+    return _save(fig, path)
+
+
+def read_validation_curve(run_dir: str | os.PathLike, metric: str = "fpr95"
+                          ) -> tuple[np.ndarray, np.ndarray, int | None]:
+    """The validation records of a training run (``RUN/metrics.jsonl``, written by the train loop).
+
+    Returns:
+      (steps (P,) int global steps, values (P,) float, first global step of phase "full" or None).
+      A line cut by a kill is skipped; a later record of the same step (a resumed run) wins.
+    Raises:
+      FileNotFoundError: the run has no metrics.jsonl.
+    """
+    path = os.path.join(os.fspath(run_dir), "metrics.jsonl")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{run_dir}: no metrics.jsonl (not a training run folder?)")
+    by_step: dict[int, float] = {}
+    full_start = None
+    with open(path) as f:
+        for line in f:
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if rec.get("phase") == "full" and full_start is None:
+                full_start = int(rec["global_step"]) - int(rec["step"])
+            if metric in rec:
+                by_step[int(rec["global_step"])] = float(rec[metric])
+    steps = np.array(sorted(by_step), dtype=int)
+    return steps, np.array([by_step[s] for s in steps], float), full_start
+
+
+def plot_validation_curves(curves: Mapping[str, tuple[np.ndarray, np.ndarray, int | None]],
+                           path: str | os.PathLike, metric: str = "fpr95",
+                           references: Mapping[str, float] | None = None) -> str:
+    """Validation metric against global step, one line per run (``read_validation_curve``'s
+    tuples), dashed horizontal lines for ``references`` (label -> value), the start of phase 2
+    dotted."""
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    starts = set()
+    for name, (steps, values, full_start) in curves.items():
+        ax.plot(steps, values, marker="o", ms=3, lw=1.6, label=name)
+        if full_start is not None:
+            starts.add(full_start)
+    for name, value in (references or {}).items():
+        ax.axhline(value, ls="--", lw=1.2, color="grey")
+        ax.text(ax.get_xlim()[0], value, f" {name} {value:.3f}", va="bottom", fontsize=8)
+    for s in sorted(starts):
+        ax.axvline(s, ls=":", lw=1, color="black")
+    ax.set_xlabel("global step (phase 1 pretrain, then phase 2 full)")
+    ax.set_ylabel("validation FPR@95" if metric == "fpr95" else metric)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
     return _save(fig, path)
