@@ -4,7 +4,7 @@
 
 The paper step (B = 6 triplets, K = 512, nsample 64: 589,824 rows) computes each per-point layer
 ``Y = X W`` and, in the backward pass, ``dX = G W^T`` and ``dW = X^T G``, chunk by chunk inside a
-``lax.map`` (``model.pooled_dense``). This times the three kinds at the step's widest layer
+``lax.map`` (``layers.pooled_dense``). This times the three kinds at the step's widest layer
 shapes (128 -> 256 and 64 -> 128) over the same 589,824 rows in chunks of ``--chunk`` rows,
 first with every core, then again in a subprocess pinned to one core
 (``os.sched_setaffinity``), and prints GFLOP/s side by side with the ratio: a kind that runs as

@@ -8,6 +8,12 @@ Weak supervision only (GPS-tagged triplets), Adam with a constant learning rate 
 6 triplets of 4,096 points, K = 512 clusters of nsample = 64 points, r = 2 m; phase 1 "pretrain"
 (2 epochs: no rotation, uniform attention, no Rotate1D), then phase 2 "full" (~65 epochs; the
 paper trains 60-70) with the detector freshly initialised and the descriptor from phase 1.
+Augmentations in the original's order, and an anchor may be its own positive (as the original).
+
+Validation: the ``clusters/`` of the Oxford data is the paper's Table 1 test set, so it never
+validates; without ``--config.val_dir=FOLDER`` (a ``clusters/`` made from held-out training
+clouds) the run has no validation FPR@95, and ``export_weights --which=best`` takes the latest
+checkpoint, with a warning.
 """
 from __future__ import annotations
 
@@ -38,6 +44,11 @@ def get_base_config() -> ml_collections.ConfigDict:
     c.crop_radius = 20.0          # R, metres, crop around the cloud origin (paper Sec. 4)
     c.prefetch = 4                # batches prepared ahead by background threads
     c.num_workers = 2             # data threads
+    c.augment_order = "original"  # the original's: Rotate1D, jitter, small rotation, shift
+                                  # ("rigid_then_jitter": this project's earlier order, with
+                                  # which the shipped weights were trained)
+    c.anchor_as_positive = True   # an anchor may be its own positive (original: d < 5 m, itself
+                                  # included; datasets/oxford.py sample_triplet)
 
     # Schedule. Phase lengths in epochs (over the training clouds) unless *_steps > 0.
     c.pretrain_epochs = 2.0       # phase 1 (paper Sec. 4)
@@ -78,9 +89,19 @@ def get_base_config() -> ml_collections.ConfigDict:
     # Checkpoints, validation, logging (steps are counted within a phase).
     c.checkpoint_every_steps = 500
     c.keep_checkpoints = 3        # the last few; the best by validation FPR@95 is kept as well
-    c.eval_every_steps = 1000     # FPR@95 on clusters/ (0: only at the end of each phase)
-    c.eval_num_pairs = 2000       # cluster pairs used (0: all), a fixed random subset
+    c.eval_every_steps = 1000     # validation FPR@95 (0: only at the end of each phase)
+    c.eval_num_pairs = 2000       # validation cluster pairs used (0: all), a fixed random subset
     c.eval_batch_size = 512       # clusters per jitted call
+    # Validation pairs are never a test set (featnet_jax/datasets/validation_source.py). The
+    # clusters/ of real Oxford data is the paper's Table 1 test set, so by default a real-data
+    # run has no validation and which="best" exports its latest checkpoint.
+    c.val_dir = ""                # a folder whose clusters/ validates (e.g. clusters cut from
+                                  # held-out training clouds); used whenever set
+    c.val_source = "auto"         # without val_dir: "auto" ("data" for the simulator's layout,
+                                  # "none" for real data), "data" or "none"
+    c.val_skip_pairs = 2000       # "data": the first pairs of data_dir/clusters/ are left out,
+                                  # for the reported FPR@95 (evaluate --task=descriptors
+                                  # --max_pairs=2000, README and BUILD_NOTES)
     c.log_every_steps = 50        # scalars to TensorBoard and metrics.jsonl
     return c
 

@@ -31,6 +31,10 @@ paper's ~250k (34 h on a GPU), and why:
 * orientation "pca" (each cluster's principal x-y axis): the learned orientation trained on the
   simulator did not transfer to the real Oxford scans (BUILD_NOTES.md section 3, item 2);
 * phases by steps (not epochs): 400 pretrain + 3,000 full steps; frequent validation/checkpoints.
+  Validation (and which="best"): a random 2,000 of the cluster pairs after the first 2,000 of
+  ``clusters/`` (``val_skip_pairs``), which are left to the reported FPR@95
+  (``evaluate --task=descriptors --max_pairs=2000``); runs before issue 21 drew them from all
+  5,000, the reported ones included.
 Everything else (B = 6, 4,096 points, r = 2 m, d = 32, margin 0.2) is the paper's.
 """
 from __future__ import annotations

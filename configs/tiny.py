@@ -35,6 +35,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.keep_checkpoints = 2
     c.eval_every_steps = 2
     c.eval_num_pairs = 16
+    c.val_skip_pairs = 4          # as synthetic's first 2,000: pairs left to a report
     c.eval_batch_size = 8
     c.log_every_steps = 1
     c.packing.step = 8            # one tier of nsample = 8 slots: the dense layout (fast compile)

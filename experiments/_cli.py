@@ -5,6 +5,7 @@ import hashlib
 import os
 import platform
 import sys
+import traceback
 import warnings
 from typing import Callable
 
@@ -74,11 +75,32 @@ def enable_compilation_cache(path: str | None) -> str | None:
     return path
 
 
-def run_main(main: Callable[[list[str]], int | None]) -> None:
+USER_ERROR_STATUS = 2      # bad input: one line on stderr
+INTERRUPTED_STATUS = 130   # Ctrl-C: 128 + SIGINT, as shells report it
+HELP_FLAGS = (app.HelpFlag, app.HelpfullFlag, app.HelpXMLFlag)   # HelpshortFlag is a HelpFlag
+
+
+def parse_flags(argv: list[str]) -> list[str]:
+    """absl's flag parsing (``app.parse_flags_with_usage``), except that ``--help``,
+    ``--helpshort``, ``--helpfull`` and ``--helpxml`` exit with status 0: absl prints the help
+    and exits with 1, which reads as a failure to scripts."""
+    try:
+        return app.parse_flags_with_usage(argv)
+    except SystemExit as e:
+        if e.code == 1 and any(isinstance(frame.f_locals.get("self"), HELP_FLAGS)
+                               for frame, _ in traceback.walk_tb(e.__traceback__)):
+            sys.exit(0)
+        raise
+
+
+def run_main(main: Callable[[list[str]], int | None], resume: str = "") -> None:
     """``absl.app.run`` that turns a :class:`UserError` into one line on stderr and exit code 2,
-    with the persistent compilation cache of ``--compilation_cache`` switched on first (and
-    freed memory retained, ``--retain_freed_memory``, and XLA:CPU's loop emitters chosen,
-    ``--xla_loop_emitters``, before any JAX computation)."""
+    and Ctrl-C (KeyboardInterrupt) into one line (``resume`` says how to go on, e.g. "the same
+    command resumes from the last checkpoint") and exit code 130, without a traceback; help
+    flags exit 0 (:func:`parse_flags`). The persistent compilation cache of
+    ``--compilation_cache`` is switched on first (and freed memory retained,
+    ``--retain_freed_memory``, and XLA:CPU's loop emitters chosen, ``--xla_loop_emitters``,
+    before any JAX computation)."""
 
     def wrapped(argv: list[str]) -> int | None:
         try:
@@ -89,20 +111,27 @@ def run_main(main: Callable[[list[str]], int | None]) -> None:
             return main(argv)
         except UserError as e:
             print(f"error: {e}", file=sys.stderr)
-            sys.exit(2)
+            sys.exit(USER_ERROR_STATUS)
+        except KeyboardInterrupt:
+            # on a terminal the line starts after the "^C" (and any progress bar) it echoed
+            print(("\n" if sys.stderr.isatty() else "") + "interrupted (Ctrl-C)"
+                  + (f"; {resume}" if resume else ""), file=sys.stderr)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            # not sys.exit: interpreter shutdown with XLA work cut short segfaults (seen in
+            # train); what is committed (finished checkpoints, written files) stays
+            os._exit(INTERRUPTED_STATUS)
 
     # the flags defined here (--compilation_cache, define_model_flags) are listed by --help
     main_module = sys.argv[0]
     for flag in flags.FLAGS.get_key_flags_for_module(__name__):
         flags.FLAGS.register_key_flag_for_module(main_module, flag)
-    app.run(wrapped)
+    app.run(wrapped, flags_parser=parse_flags)
 
 
 def define_model_flags() -> None:
     """The weights and inference flags shared by register, evaluate, extract and visualize
-    (``None`` keeps the value of the weights' config; protocol.inference_config applies them)."""
-    from absl import flags
-
+    (``None`` keeps the value of the weights' config; config.inference_config applies them)."""
     flags.DEFINE_string("checkpoint", None, "Weights: a .msgpack file / weights folder, or a "
                         "training workdir (Orbax checkpoints). Default: the shipped weights.")
     flags.DEFINE_float("nms_radius", None, "Non-maximum suppression radius r_nms, metres "

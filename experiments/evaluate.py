@@ -34,7 +34,6 @@ Examples:
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 import warnings
@@ -42,6 +41,12 @@ import warnings
 from absl import flags, logging
 
 from experiments._cli import define_model_flags, run_main
+from featnet_jax.config import FeatNetConfig, inference_config, ransac_config
+from featnet_jax.datasets import get_dataset
+from featnet_jax.errors import UserError
+from featnet_jax.evaluation import protocol, report
+from featnet_jax.evaluation.baselines import METHODS, NEEDS_MODEL
+from featnet_jax.pretrained import load_model
 
 FLAGS = flags.FLAGS
 flags.DEFINE_enum("task", "registration", ["registration", "descriptors"],
@@ -59,6 +64,11 @@ flags.DEFINE_integer("trials", None, "Random rotation/downsampling trials per pa
 flags.DEFINE_integer("seed", 0, "Seed of the whole evaluation.")
 flags.DEFINE_integer("num_points", 16384, "Points per cloud after random downsampling.")
 flags.DEFINE_bool("rotate", True, "Rotate each cloud by a random yaw (the paper's protocol).")
+# the choices are protocol.MATCH_DIRECTIONS, spelt out so that --help does not import JAX
+flags.DEFINE_enum("match_direction", "1to2", ["1to2", "2to1"],
+                  "1to2 (the original's): each keypoint of cloud 1 (idx1) is matched to its "
+                  "nearest descriptor in cloud 2; 2to1: cloud 2's keypoints into cloud 1. The "
+                  "estimate compared with the ground truth maps cloud 2 into cloud 1 either way.")
 define_model_flags()
 flags.DEFINE_float("ransac_threshold", 1.0, "RANSAC inlier threshold, metres.")
 flags.DEFINE_integer("ransac_max_iterations", 10_000, "RANSAC iteration cap.")
@@ -66,7 +76,6 @@ flags.DEFINE_bool("progress", True, "Show a progress bar.")
 
 
 def _methods(valid):
-    from featnet_jax.errors import UserError
     ms = [m.strip() for m in FLAGS.methods.split(",") if m.strip()]
     bad = [m for m in ms if m not in valid]
     if not ms or bad:
@@ -80,43 +89,22 @@ def main(argv):
         raise flags.Error(f"unexpected arguments: {argv[1:]}")
     warnings.filterwarnings("default")
     logging.set_verbosity(logging.WARNING)   # no INFO lines of JAX backend probing
-    from featnet_jax.errors import UserError
-    from featnet_jax.evaluation import metrics, plots, protocol
-    from featnet_jax.evaluation.baselines import METHOD_NAMES, METHODS, NEEDS_MODEL
-
     if not FLAGS.data_dir or not FLAGS.output_dir:
         raise UserError("pass --data_dir (dataset folder) and --output_dir (results folder)")
     if FLAGS.max_pairs is not None and FLAGS.max_pairs < 1:
         raise UserError("--max_pairs must be >= 1")
-    dataset = protocol.get_eval_dataset(FLAGS.dataset, FLAGS.data_dir)
+    dataset = get_dataset(FLAGS.dataset, FLAGS.data_dir)
     os.makedirs(FLAGS.output_dir, exist_ok=True)
     out = lambda name: os.path.join(FLAGS.output_dir, name)  # noqa: E731
 
     if FLAGS.task == "descriptors":
         methods = _methods(["ours", "fpfh"])
-        variables, config, wname = (protocol.load_model(FLAGS.checkpoint) if "ours" in methods
-                                    else (None, protocol.FeatNetConfig(), None))
+        variables, config, wname = (load_model(FLAGS.checkpoint) if "ours" in methods
+                                    else (None, FeatNetConfig(), None))
         res = protocol.evaluate_descriptors(dataset, variables, config, methods,
                                             FLAGS.max_pairs, FLAGS.progress)
-        names = {"ours": "3DFeat-Net (ours)", "fpfh": "FPFH"}
-        summary = {m: {k: r[k] for k in ("fpr95", "num_pairs", "num_matching")}
-                   for m, r in res.items()}
-        with open(out("descriptors.json"), "w") as fh:
-            json.dump(metrics.json_safe({**summary, "_settings": {"weights": wname, "radius_m": 2.0,
-                                                "dataset": FLAGS.dataset,
-                                                "data_dir": FLAGS.data_dir}}), fh, indent=2)
-        lines = ["# Descriptor matching (paper Table 1)", "",
-                 "| Descriptor | FPR @ 95 % recall | Pairs (matching) |", "|---|---|---|"]
-        lines += [f"| {names[m]} | {100 * r['fpr95']:.2f} % | {r['num_pairs']} "
-                  f"({r['num_matching']}) |" for m, r in summary.items()]
-        lines += ["", "Cluster radius r = 2 m for both; descriptors at the cluster centre; "
-                  "Euclidean distances.", ""]
-        with open(out("descriptors.md"), "w") as fh:
-            fh.write("\n".join(lines))
-        plots.plot_roc({names[m]: metrics.roc_curve(r["distances"], r["labels"])
-                        for m, r in res.items()}, out("roc.png"),
-                       {names[m]: r["fpr95"] for m, r in res.items()})
-        print("\n".join(lines))
+        print(report.write_descriptor_report(FLAGS.output_dir, res, wname, FLAGS.dataset,
+                                             FLAGS.data_dir))
         print(f"written: {out('descriptors.json')}, {out('descriptors.md')}, {out('roc.png')}")
         return 0
 
@@ -125,46 +113,29 @@ def main(argv):
     if trials < 1:
         raise UserError("--trials must be >= 1")
     if any(m in NEEDS_MODEL for m in methods):
-        variables, config, wname = protocol.load_model(FLAGS.checkpoint)
+        variables, config, wname = load_model(FLAGS.checkpoint)
     else:
-        variables, config, wname = None, protocol.FeatNetConfig(), None
-    config = protocol.inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
-                                      FLAGS.matmul_dtype)
-    rcfg = protocol.ransac_config(FLAGS.ransac_threshold, FLAGS.ransac_max_iterations)
+        variables, config, wname = None, FeatNetConfig(), None
+    config = inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
+                              FLAGS.matmul_dtype)
+    rcfg = ransac_config(FLAGS.ransac_threshold, FLAGS.ransac_max_iterations)
     settings = protocol.EvalSettings(num_points=FLAGS.num_points, rotate=FLAGS.rotate,
-                                     trials=trials, seed=FLAGS.seed)
+                                     trials=trials, seed=FLAGS.seed,
+                                     match_direction=FLAGS.match_direction)
     t0 = time.perf_counter()
     results = protocol.evaluate_registration(dataset, methods, variables, config, rcfg, settings,
                                              FLAGS.max_pairs, pairs_csv=out("pairs.csv"),
                                              progress=FLAGS.progress)
     wall = time.perf_counter() - t0
-    with open(out("results.json"), "w") as fh:
-        json.dump(metrics.json_safe(results), fh, indent=2)
     setting_dict = {"dataset": FLAGS.dataset, "data_dir": FLAGS.data_dir, "methods": methods,
                     "weights": wname, "trials": trials, "seed": FLAGS.seed,
                     "max_pairs": FLAGS.max_pairs, "num_points": FLAGS.num_points,
-                    "rotate": FLAGS.rotate, "nms_radius": config.nms_radius, "beta": config.beta,
+                    "rotate": FLAGS.rotate, "match_direction": FLAGS.match_direction,
+                    "nms_radius": config.nms_radius, "beta": config.beta,
                     "matmul_dtype": config.matmul_dtype,
                     "max_keypoints": config.max_keypoints, "ransac_threshold": rcfg.threshold,
-                    "ransac_max_iterations": rcfg.max_iterations, "wall_s": wall,
-                    "rre_definition": metrics.RRE_DEFINITION}
-    with open(out("settings.json"), "w") as fh:
-        json.dump(metrics.json_safe(setting_dict), fh, indent=2)
-    n = next(iter(results.values()))["num_pairs"]
-    title = (f"Registration on {FLAGS.dataset} ({n // trials} pairs"
-             + (f" x {trials} random-yaw trials" if trials > 1 else "") + ")")
-    md = metrics.results_markdown(results, title, METHOD_NAMES)
-    md += (f"\nWeights: {wname or 'not used'}. Seed {FLAGS.seed}; clouds randomly rotated about z: "
-           f"{FLAGS.rotate}, downsampled to {FLAGS.num_points} points; M = "
-           f"{config.max_keypoints}, r_nms = {config.nms_radius} m, beta = {config.beta}; "
-           f"RANSAC threshold {rcfg.threshold} m, cap {rcfg.max_iterations}.\n")
-    with open(out("results.md"), "w") as fh:
-        fh.write(md)
-    thr = next(iter(results.values()))["thresholds"]
-    plots.plot_precision_curves(thr, {METHOD_NAMES[m]: r["precision_curve"]
-                                      for m, r in results.items()}, out("precision.png"),
-                                title=f"Keypoint match precision ({FLAGS.dataset})")
-    print(md)
+                    "ransac_max_iterations": rcfg.max_iterations, "wall_s": wall}
+    print(report.write_registration_report(FLAGS.output_dir, results, setting_dict))
     files = ("results.json", "results.md", "pairs.csv", "precision.png")
     print(f"written: {', '.join(out(f) for f in files)} ({wall:.1f} s)")
     return 0

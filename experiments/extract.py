@@ -4,13 +4,16 @@ Each cloud ``NAME.ext`` gives ``OUT/NAME.bin``: float32 rows ``x y z f_1 .. f_d`
 its descriptor), in the cloud's own frame. Clouds are spread round-robin over all
 ``jax.devices()`` (dispatched asynchronously, one cloud per device at a time).
 
+Each cloud is prepared as register prepares it (VoxelGrid 0.2 m, at most 16,384 points;
+featnet_jax.pipeline.prepare); the keypoints are written in the cloud file's own frame.
+
 Examples:
 
-  python -m experiments.extract --data_dir=../shared/data/3dfeatnet_example --output_dir=out/feat
-  python -m experiments.extract --data_dir=data/tiny/test_models --output_dir=out/feat \\
-      --max_keypoints=512 --checkpoint=workdir/
-  # raw KITTI velodyne scans (4 columns)
-  python -m experiments.extract --data_dir=kitti/sequences/00/velodyne --cols=4 --output_dir=out/k
+  # a folder of clouds to try it on: the demo pair written as files
+  python -m experiments.register --demo --save_pair demo_pair
+  python -m experiments.extract --data_dir=demo_pair --output_dir=out/feat
+  python -m experiments.extract --data_dir=demo_pair --output_dir=out/feat \\
+      --max_keypoints=512 --voxel_size=0 --num_points=0
 """
 from __future__ import annotations
 
@@ -18,9 +21,21 @@ import os
 import sys
 import warnings
 
+import jax
+import numpy as np
 from absl import flags, logging
+from tqdm import tqdm
 
 from experiments._cli import define_model_flags, run_main
+from experiments._preparation import (define_preparation_flags, describe_preparation,
+                                      preparation_from_flags)
+from featnet_jax.config import inference_config
+from featnet_jax.datasets import GenericDataset
+from featnet_jax.errors import UserError
+from featnet_jax.inference import detect_and_describe
+from featnet_jax.io import features_array, write_bin
+from featnet_jax.pipeline import Preparation, load_points, prepare
+from featnet_jax.pretrained import load_model
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("data_dir", None, "Folder of point clouds (.bin .npy .ply .pcd .csv .xyz "
@@ -28,34 +43,22 @@ flags.DEFINE_string("data_dir", None, "Folder of point clouds (.bin .npy .ply .p
 flags.DEFINE_string("output_dir", None, "Folder for the feature files.")
 flags.DEFINE_integer("cols", None, "Columns of float32 .bin files (3, 4 or 6; default 6).")
 define_model_flags()
-flags.DEFINE_integer("num_points", 0, "Randomly downsample each cloud to this many points first "
-                     "(0: all points).")
-flags.DEFINE_integer("seed", 0, "Seed of the downsampling.")
+define_preparation_flags()
+flags.DEFINE_integer("seed", 0, "Seed of the random subsets.")
 flags.DEFINE_bool("progress", True, "Show a progress bar.")
 
 
 def list_clouds(folder: str) -> list[str]:
     """Point cloud files of ``folder`` (sorted), or a DatasetError."""
-    from featnet_jax.datasets import GenericDataset
     return [str(p) for p in GenericDataset(folder).paths]
 
 
-def extract_folder(paths, out_dir, variables, config, num_points=0, seed=0, cols=None,
-                   progress=True):
+def extract_folder(paths, out_dir, variables, config, preparation=Preparation(), seed=0,
+                   cols=None, progress=True):
     """Features of every cloud in ``paths`` into ``out_dir``; clouds round-robin over devices.
 
     Returns ``(written paths, {path: error message})``.
     """
-    import jax
-    import numpy as np
-    from tqdm import tqdm
-
-    from featnet_jax.errors import UserError
-    from featnet_jax.evaluation.baselines import to_numpy
-    from featnet_jax.evaluation.protocol import features_array, load_cloud
-    from featnet_jax.inference import detect_and_describe
-    from featnet_jax.io import write_bin
-
     devices = jax.devices()
     var_on = [jax.device_put(variables, d) for d in devices]
     written, failed = [], {}
@@ -66,19 +69,20 @@ def extract_folder(paths, out_dir, variables, config, num_points=0, seed=0, cols
         pending = []
         for j, p in enumerate(group):           # dispatch (asynchronous) ...
             try:
-                pts = load_cloud(p, cols, config.min_points)
+                cloud = prepare(load_points(p, cols, config.min_points),
+                                np.random.default_rng([seed, start + j]), preparation, p)
             except UserError as e:
                 failed[p] = str(e)
                 continue
-            if num_points:
-                rng = np.random.default_rng([seed, start + j])
-                pts = pts[rng.permutation(len(pts))[:num_points]]
-            x = jax.device_put(pts, devices[j])
-            pending.append((p, detect_and_describe(var_on[j], x, config=config)))
-        for p, f in pending:                    # ... then collect
+            x = jax.device_put(cloud.points, devices[j])
+            # not pipeline.extract_features, which waits for its result: the devices run at once
+            pending.append((p, cloud, detect_and_describe(var_on[j], x, config=config)))
+        for p, cloud, f in pending:             # ... then collect
             name = os.path.splitext(os.path.basename(p))[0] + ".bin"
             dst = os.path.join(out_dir, name)
-            write_bin(dst, features_array(to_numpy(f)))
+            rows = features_array(f)
+            rows[:, :3] = np.asarray(rows[:, :3], np.float64) + cloud.origin   # file's frame
+            write_bin(dst, rows)
             written.append(dst)
         bar.update(len(group))
     bar.close()
@@ -90,22 +94,19 @@ def main(argv):
         raise flags.Error(f"unexpected arguments: {argv[1:]}")
     warnings.filterwarnings("default")
     logging.set_verbosity(logging.WARNING)   # no INFO lines of JAX backend probing
-    import jax
-
-    from featnet_jax.errors import UserError
-    from featnet_jax.evaluation import protocol
-
     if not FLAGS.data_dir or not FLAGS.output_dir:
         raise UserError("pass --data_dir (folder of clouds) and --output_dir")
     paths = list_clouds(FLAGS.data_dir)
-    variables, config, wname = protocol.load_model(FLAGS.checkpoint)
-    config = protocol.inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
-                                      FLAGS.matmul_dtype)
+    variables, config, wname = load_model(FLAGS.checkpoint)
+    config = inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
+                              FLAGS.matmul_dtype)
     os.makedirs(FLAGS.output_dir, exist_ok=True)
     print(f"{len(paths)} clouds, {len(jax.devices())} device(s) "
           f"({jax.devices()[0].platform}), weights: {wname}")
-    written, failed = extract_folder(paths, FLAGS.output_dir, variables, config,
-                                     FLAGS.num_points, FLAGS.seed, FLAGS.cols, FLAGS.progress)
+    preparation = preparation_from_flags()
+    print(f"preparation: {describe_preparation(preparation)}")
+    written, failed = extract_folder(paths, FLAGS.output_dir, variables, config, preparation,
+                                     FLAGS.seed, FLAGS.cols, FLAGS.progress)
     print(f"wrote {len(written)} feature files (float32 rows x y z f_1..f_"
           f"{config.descriptor_dim}) to {FLAGS.output_dir}")
     if failed:

@@ -31,4 +31,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    run_main(main)
+    run_main(main, resume="the same command resumes the dataset, keeping what is already written")

@@ -1,6 +1,6 @@
 r"""Prepare KITTI odometry sequences as 3DFeat-Net test (and optionally training) data.
 
-What the original MATLAB preparation did (REFERENCE.md "KITTI preparation"): keep a scan every
+What the original 3DFeat-Net repository's MATLAB preparation did: keep a scan every
 ~10 m of trajectory, VoxelGrid 0.2 m, normals (9 nearest neighbours), pairs whose positions are
 < 10 m apart, ground truth from the odometry poses converted to the velodyne frame
 (``T_velo = Tr^-1 * T_cam * Tr``). Writes the Oxford test layout:
@@ -32,11 +32,11 @@ from absl import flags
 from tqdm import tqdm
 
 from experiments._cli import run_main
-from featnet_jax.datasets.base import write_layout_bin
 from featnet_jax.datasets.kitti import (KittiRawSequence, list_sequences, near_pairs,
                                         preprocess_scan, select_keyframes)
 from featnet_jax.errors import DatasetError
 from featnet_jax.geometry import matrix_to_quat, random_yaw_transform
+from featnet_jax.io import write_bin
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("kitti_root", None, "KITTI odometry root holding sequences/XX/velodyne, "
@@ -118,7 +118,7 @@ def prepare(kitti_root, out, sequences=None, *, spacing=10.0, pair_distance=10.0
             if num_points and len(cloud) > num_points:
                 cloud = cloud[np.sort(rng.choice(len(cloud), num_points, replace=False))]
             cloud = np.concatenate([cloud[:, :3] @ Y[:3, :3].T, cloud[:, 3:] @ Y[:3, :3].T], 1)
-            write_layout_bin(test_dir / f"{idx}.bin", cloud)
+            write_bin(test_dir / f"{idx}.bin", cloud)
             x, y, z = V[f, :3, 3]
             meta_rows.append(f"{idx} {seq.name} {int(f)} {x:.4f} {y:.4f} {z:.4f}")
             ids.append(idx)
@@ -152,7 +152,7 @@ def prepare(kitti_root, out, sequences=None, *, spacing=10.0, pair_distance=10.0
                 i = offset + k
                 cloud = preprocess_scan(seq.load_scan(int(f))[:, :3], source=str(seq.scans[f]),
                                         **kw)
-                write_layout_bin(train_dir / "clouds" / f"{i}.bin", cloud)
+                write_bin(train_dir / "clouds" / f"{i}.bin", cloud)
                 others = np.arange(len(keep)) != k
                 p = offset + np.flatnonzero((d[k] < positive_radius) & others)
                 n = offset + np.flatnonzero((d[k] < non_negative_radius) & others)

@@ -1,39 +1,61 @@
 """Register two point clouds with 3DFeat-Net keypoints + descriptors and RANSAC.
 
-Prints keypoints per cloud, putative matches, RANSAC inliers and iterations, the 4x4 transform
-that maps the source cloud into the target's frame, and the time of each stage.
+Each cloud is first prepared as the training clouds were (paper Sec. 5.1): optional range crop
+(--max_range), VoxelGrid 0.2 m (--voxel_size; 0 turns it off), a seeded random subset of at most
+16,384 points (--num_points), in a local frame (an origin subtracted in float64, so that
+georeferenced clouds keep their precision). Prints each step's point counts, keypoints per cloud,
+putative matches, RANSAC inliers and iterations, whether the result is trusted (a rule calibrated
+on data, featnet_jax/acceptance.py), the 4x4 transform that maps the source cloud into the
+target's frame (float64, the files' own frames), and the time of each stage.
 
 Examples:
 
   # No files needed: a built-in synthetic pair (seeded), with its error against the ground truth
   python -m experiments.register --demo
 
-  # The real Oxford example pair (float32 .bin, 6 columns x y z nx ny nz)
-  python -m experiments.register \\
-      --src ../shared/data/3dfeatnet_example/oxford_456.bin \\
-      --tgt ../shared/data/3dfeatnet_example/oxford_270.bin \\
+  # The demo pair written as files (demo_pair/src.npy, tgt.npy, ground_truth.json), then
+  # registered from the files, with a JSON result and a picture
+  python -m experiments.register --demo --save_pair demo_pair
+  python -m experiments.register --src demo_pair/src.npy --tgt demo_pair/tgt.npy \\
       --output result.json --viz registration.png
 
-  # Raw KITTI velodyne scans (4 columns), other weights, ICP refinement, features saved
-  python -m experiments.register --src a.bin --tgt b.bin --cols 4 \\
-      --checkpoint workdir/ --icp --save_features features/
+  # ICP refinement (kept only when it helps), features saved; other settings of preparation
+  python -m experiments.register --src demo_pair/src.npy --tgt demo_pair/tgt.npy --icp \\
+      --save_features features/ --voxel_size 0 --num_points 0
 
-  # Other formats (.npy, .ply, .pcd, .csv/.xyz/.txt) are read by extension
-  python -m experiments.register --src a.ply --tgt b.pcd --max_keypoints 512 --nms_radius 0.3
+Your own clouds: raw Lidar scans (KITTI velodyne .bin: x y z reflectance), .npy, .ply, .pcd,
+.csv/.xyz/.txt and the other formats of featnet_jax.io are read by extension (--cols for a .bin
+whose column count is ambiguous), e.g. --src scan_a.bin --tgt scan_b.bin. The real Oxford
+example pair of the original 3DFeat-Net (oxford_270.bin, oxford_456.bin, 6 columns) is in the
+example_data/ folder of its repository.
 
-Exit status: 0 on success, 2 with a one-line message for bad input or when registration fails
-(too few keypoints, no RANSAC model).
+Exit status: 0 on success; 2 with a one-line message for bad input (files, flags); 3 when
+registration fails or is not trusted (too few keypoints, no RANSAC model, or evidence below the
+calibrated rule: e.g. clouds that do not overlap); the reason is printed and, with --output,
+written as "failure_reason" beside "success": false.
 """
 from __future__ import annotations
 
 import json
+import sys
 import time
 import warnings
 from pathlib import Path
 
+import numpy as np
+
 from absl import flags, logging
 
 from experiments._cli import define_model_flags, run_main
+from experiments._preparation import (define_preparation_flags, describe_preparation,
+                                      describe_steps, local_origin_note, preparation_from_flags)
+from featnet_jax.config import inference_config, ransac_config
+from featnet_jax.errors import UserError
+from featnet_jax.evaluation.metrics import SUCCESS_RRE, SUCCESS_RTE, is_success, json_safe
+from featnet_jax.geometry import rre_deg, rte
+from featnet_jax.io import save_features
+from featnet_jax.pipeline import load_points, register
+from featnet_jax.pretrained import load_model
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("src", None, "Source point cloud (mapped into the target's frame).")
@@ -43,8 +65,7 @@ define_model_flags()
 flags.DEFINE_float("ransac_threshold", 1.0, "RANSAC inlier threshold, metres.")
 flags.DEFINE_integer("ransac_max_iterations", 10_000, "RANSAC iteration cap.")
 flags.DEFINE_integer("seed", 0, "Seed of RANSAC (and of the demo pair).")
-flags.DEFINE_integer("num_points", 0, "Randomly downsample each cloud to this many points "
-                     "(0: use all points).")
+define_preparation_flags()
 flags.DEFINE_string("output", None, "Write the result as JSON to this file.")
 flags.DEFINE_string("save_features", None, "Write each cloud's keypoints and descriptors to this "
                     "folder as float32 .bin rows 'x y z f_1 .. f_d'.")
@@ -54,6 +75,12 @@ flags.DEFINE_string("viz", None, "Draw both clouds aligned (top and side view) w
                     "outlier matches into this image (.png).")
 flags.DEFINE_bool("demo", False, "Register a built-in synthetic pair and print the error "
                   "against its ground truth (no files needed).")
+flags.DEFINE_string("save_pair", None, "With --demo: also write the pair to this folder "
+                    "(src.npy, tgt.npy: (N, 3) float32 metres; ground_truth.json: 4x4 src -> "
+                    "tgt), to try --src/--tgt on.")
+
+#: Exit status of a registration that failed or is not trusted (bad input is 2).
+REGISTRATION_FAILED_STATUS = 3
 
 
 def _fmt_matrix(T) -> str:
@@ -65,62 +92,69 @@ def main(argv):
         raise flags.Error(f"unexpected arguments: {argv[1:]}")
     warnings.filterwarnings("default")
     logging.set_verbosity(logging.WARNING)   # no INFO lines of JAX backend probing
-    import numpy as np
-
-    from featnet_jax.errors import RegistrationError, UserError
-    from featnet_jax.evaluation import protocol
-    from featnet_jax.evaluation.metrics import json_safe
-
     if FLAGS.demo:
         if FLAGS.src or FLAGS.tgt:
             raise UserError("--demo registers a built-in pair; do not pass --src/--tgt with it")
     elif not FLAGS.src or not FLAGS.tgt:
         raise UserError("pass --src and --tgt (point cloud files), or --demo")
+    if FLAGS.save_pair and not FLAGS.demo:
+        raise UserError("--save_pair writes the demo pair: pass it with --demo")
+    preparation = preparation_from_flags()
 
     t0 = time.perf_counter()
-    variables, config, weights_name = protocol.load_model(FLAGS.checkpoint)
-    config = protocol.inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
-                                      FLAGS.matmul_dtype)
-    ransac_config = protocol.ransac_config(FLAGS.ransac_threshold, FLAGS.ransac_max_iterations)
+    variables, config, weights_name = load_model(FLAGS.checkpoint)
+    config = inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
+                              FLAGS.matmul_dtype)
+    rcfg = ransac_config(FLAGS.ransac_threshold, FLAGS.ransac_max_iterations)
     t_load = time.perf_counter() - t0
 
     T_gt = None
     if FLAGS.demo:
-        src, tgt, T_gt, demo_source = protocol.demo_pair(FLAGS.seed)
-        src_name, tgt_name = f"demo source ({demo_source})", f"demo target ({demo_source})"
+        # lazy: the simulator (world building, Open3D ray casting) is imported only for --demo
+        from featnet_jax.sim import demo
+        src, tgt, T_gt = demo.demo_pair(FLAGS.seed)
+        src_name = f"demo source ({demo.DESCRIPTION})"
+        tgt_name = f"demo target ({demo.DESCRIPTION})"
+        if FLAGS.save_pair:
+            _save_pair(Path(FLAGS.save_pair), src, tgt, T_gt)
     else:
-        src = protocol.load_cloud(FLAGS.src, FLAGS.cols, config.min_points)
-        tgt = protocol.load_cloud(FLAGS.tgt, FLAGS.cols, config.min_points)
+        src = load_points(FLAGS.src, FLAGS.cols, config.min_points)
+        tgt = load_points(FLAGS.tgt, FLAGS.cols, config.min_points)
         src_name, tgt_name = FLAGS.src, FLAGS.tgt
-    if FLAGS.num_points:
-        rng = np.random.default_rng(FLAGS.seed)
-        src = src[rng.permutation(len(src))[:FLAGS.num_points]]
-        tgt = tgt[rng.permutation(len(tgt))[:FLAGS.num_points]]
 
-    res = protocol.register_clouds(src, tgt, variables, config, ransac_config, seed=FLAGS.seed,
-                                   icp=FLAGS.icp, icp_distance=FLAGS.icp_distance)
+    result = register(src, tgt, variables, config, rcfg, seed=FLAGS.seed, icp=FLAGS.icp,
+                      icp_distance=FLAGS.icp_distance, preparation=preparation)
+    res = result.to_dict()
     res["weights"] = weights_name
     res["timing_s"]["load_weights"] = t_load
     res["src"], res["tgt"] = src_name, tgt_name
     if T_gt is not None:
-        from featnet_jax.geometry import rre_deg, rte
         res["ground_truth"] = T_gt.tolist()
-        res["rte_m"] = rte(np.asarray(res["transform"]), T_gt)
-        res["rre_deg"] = rre_deg(np.asarray(res["transform"]), T_gt)
+        res["rte_m"] = rte(result.transform, T_gt)
+        res["rre_deg"] = rre_deg(result.transform, T_gt)
+        if res["success"] and not is_success(res["rte_m"], res["rre_deg"]):
+            res["success"] = False
+            res["failure_reason"] = (f"the demo pair was registered wrongly (RTE "
+                                     f"{res['rte_m']:.2f} m, RRE {res['rre_deg']:.2f} deg; "
+                                     f"weights: {res['weights']})")
 
-    _print_summary(res, src, tgt)
+    _print_summary(res, result, preparation)
     if FLAGS.save_features:
-        paths = protocol.save_features(FLAGS.save_features, res.pop("_features"),
-                                       [src_name if not FLAGS.demo else "demo_src.bin",
-                                        tgt_name if not FLAGS.demo else "demo_tgt.bin"])
+        # keypoints back in each file's own frame (float32 rows, as the original's files)
+        feats = [f._replace(keypoints=(f.keypoints + c.origin).astype(np.float32))
+                 for f, c in ((result.features_src, result.src),
+                              (result.features_tgt, result.tgt))]
+        paths = save_features(FLAGS.save_features, feats,
+                              [src_name if not FLAGS.demo else "demo_src.bin",
+                               tgt_name if not FLAGS.demo else "demo_tgt.bin"])
         res["features_files"] = paths
         print("features written: " + ", ".join(paths))
-    res.pop("_features", None)
-    matches = res.pop("_matches")
     if FLAGS.viz:
+        # lazy: matplotlib is imported only when a picture is asked for
         from featnet_jax.evaluation.plots import plot_registration
-        plot_registration(src, tgt, np.asarray(res["transform"]), FLAGS.viz, matches[0],
-                          matches[1], matches[2], title=f"{Path(src_name).name} -> "
+        m = result.matches
+        plot_registration(result.points_src, result.points_tgt, result.transform_local,
+                          FLAGS.viz, m.src, m.tgt, m.inliers, title=f"{Path(src_name).name} -> "
                           f"{Path(tgt_name).name}: {res['num_inliers']} inliers")
         print(f"picture written: {FLAGS.viz}")
     if FLAGS.output:
@@ -129,33 +163,50 @@ def main(argv):
             json.dump(json_safe(res), fh, indent=2)
         print(f"result written: {FLAGS.output}")
     if not res["success"]:
-        raise RegistrationError(res["failure"])
-    if "rte_m" in res and not (res["rte_m"] < 2.0 and res["rre_deg"] < 5.0):
-        raise RegistrationError(f"the demo pair was registered wrongly (RTE {res['rte_m']:.2f} m, "
-                                f"RRE {res['rre_deg']:.2f} deg; weights: {res['weights']})")
+        print(f"registration failed: {res['failure_reason']}", file=sys.stderr)
+        sys.exit(REGISTRATION_FAILED_STATUS)
     return 0
 
 
-def _print_summary(res, src, tgt) -> None:
+def _save_pair(folder: Path, src, tgt, T_gt) -> None:
+    """The demo pair as files: ``src.npy``, ``tgt.npy`` and ``ground_truth.json`` (not a
+    point cloud extension: the folder is a folder of two clouds for ``extract``)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    np.save(folder / "src.npy", np.asarray(src, np.float32))
+    np.save(folder / "tgt.npy", np.asarray(tgt, np.float32))
+    with open(folder / "ground_truth.json", "w") as fh:
+        json.dump({"transform": np.asarray(T_gt).tolist(),
+                   "maps": "src.npy's points into tgt.npy's frame"}, fh, indent=2)
+    print(f"demo pair written: {folder}/src.npy, tgt.npy, ground_truth.json")
+
+
+def _print_summary(res, result, preparation) -> None:
     t = res["timing_s"]
     print(f"3DFeat-Net registration (weights: {res['weights']})")
-    print(f"  source {res['src']}: {len(src)} points -> {res['keypoints_src']} keypoints "
-          f"({t['features_src']:.2f} s, includes JIT compilation)")
-    print(f"  target {res['tgt']}: {len(tgt)} points -> {res['keypoints_tgt']} keypoints "
-          f"({t['features_tgt']:.2f} s)")
+    print(f"  preparation ({t['prepare']:.2f} s): {describe_preparation(preparation)}")
+    for side, cloud in (("source", result.src), ("target", result.tgt)):
+        print(f"    {side} {res['src' if side == 'source' else 'tgt']}: "
+              f"{describe_steps(cloud.steps)}{local_origin_note(cloud)}")
+    print(f"  source: {res['keypoints_src']} keypoints ({t['features_src']:.2f} s, includes JIT "
+          f"compilation); target: {res['keypoints_tgt']} keypoints ({t['features_tgt']:.2f} s)")
     print(f"  putative matches (nearest descriptor): {res['putative_matches']}")
-    print(f"  RANSAC: {res['num_inliers']} inliers, {res['ransac_iterations']} iterations "
-          f"({t['ransac']:.2f} s, threshold {res['ransac_threshold']} m)")
+    print(f"  RANSAC: {res['num_inliers']} inliers ({res['inlier_ratio']:.1%}), "
+          f"{res['ransac_iterations']} iterations"
+          f"{' (the cap)' if res['ransac_hit_cap'] else ''} ({t['ransac']:.2f} s, threshold "
+          f"{res['ransac_threshold']} m)")
     if "icp" in res:
-        i = res["icp"]
-        print(f"  ICP (point-to-plane): fitness {i['fitness']:.3f}, inlier RMSE "
-              f"{i['inlier_rmse']:.3f} m ({t['icp']:.2f} s)")
+        r, i = res["ransac"], res["icp"]
+        print(f"  ICP (point-to-plane, {t['icp']:.2f} s): fitness RANSAC {r['fitness']:.3f} "
+              f"(RMSE {r['inlier_rmse']:.3f} m) -> ICP {i['fitness']:.3f} (RMSE "
+              f"{i['inlier_rmse']:.3f} m); {i['reason']}")
+    print(f"  result: {'trusted' if res['success'] else 'NOT trusted: ' + res['failure_reason']}")
     print("  transform (source -> target frame):")
     print(_fmt_matrix(res["transform"]))
     if "rte_m" in res:
-        ok = res["rte_m"] < 2.0 and res["rre_deg"] < 5.0
+        ok = is_success(res["rte_m"], res["rre_deg"])
         print(f"  error vs ground truth: RTE {res['rte_m']:.3f} m, RRE {res['rre_deg']:.3f} deg "
-              f"({'success' if ok else 'FAILED'}: RTE < 2 m and RRE < 5 deg)")
+              f"({'success' if ok else 'FAILED'}: RTE < {SUCCESS_RTE:g} m and RRE < "
+              f"{SUCCESS_RRE:g} deg)")
     print(f"  total {sum(t.values()):.2f} s (weights {t['load_weights']:.2f} s)")
 
 

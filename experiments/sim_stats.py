@@ -1,16 +1,20 @@
 """Realism of the simulator: synthetic test clouds beside the real Oxford example clouds.
 
-    python -m experiments.sim_stats --data=/work/data/synth_default
+    python -m experiments.make_synthetic --preset=tiny --out=synth_tiny
+    python -m experiments.sim_stats --data=synth_tiny --real_dir=example_data
 
 Prints a markdown table: points per cloud, share of ground points, heights above the ground,
 |n_z| distribution, nearest-neighbour spacing, and the success rate of Open3D ISS + FPFH + RANSAC
 under the paper protocol (RANSAC 3-point, 1.0 m inlier threshold, <= 10,000 iterations at 99 %
 confidence; success when RTE < 2 m and RRE < 5 deg) on synthetic test pairs and on random-yaw
-trials of the real example pair (ground truth from REFERENCE.md, test case 26).
+trials of the real example pair: ``oxford_270.bin`` and ``oxford_456.bin`` of the
+``example_data/`` folder of the original 3DFeat-Net repository, test case 26 of its Oxford test
+set. Without that folder only the synthetic side is shown.
 """
 from __future__ import annotations
 
 import os
+import sys
 
 import numpy as np
 import open3d as o3d
@@ -18,22 +22,23 @@ from absl import flags
 from scipy.spatial import cKDTree
 
 from experiments._cli import run_main
-from featnet_jax.errors import DatasetError
+from featnet_jax.datasets.example import EXAMPLE_INDICES, EXAMPLE_Q, EXAMPLE_T
+from featnet_jax.errors import DatasetError, UserError
 from featnet_jax.geometry import make_transform, quat_to_matrix, random_yaw_transform, rre_deg, rte
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("data", None, "synthetic dataset root (with test_models/)")
 flags.DEFINE_string("real_dir", os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data",
-                                             "3dfeatnet_example"), "folder of oxford_270.bin / oxford_456.bin")
+                                             "3dfeatnet_example"),
+                    "folder of oxford_270.bin / oxford_456.bin (the original 3DFeat-Net "
+                    "repository's example_data/); skipped when absent")
 flags.DEFINE_integer("trials", 30, "random-yaw trials of the real pair")
 flags.DEFINE_integer("max_pairs", 60, "synthetic test pairs to register (random subset)")
 flags.DEFINE_integer("max_clouds", 40, "synthetic clouds for the statistics")
 flags.DEFINE_integer("seed", 0, "random seed")
 
-# ground truth of the example pair: maps oxford_456 into oxford_270's frame (REFERENCE.md)
-REAL_T = make_transform(
-    quat_to_matrix([0.949471387446567, -0.00459102089212152, -0.000201595593149864, -0.313819958426285]),
-    [11.2205663032545, 4.91111082490333, 0.113109519604])
+# ground truth of the example pair: maps oxford_456 into oxford_270's frame
+REAL_T = make_transform(quat_to_matrix(np.array(EXAMPLE_Q)), np.array(EXAMPLE_T))
 
 
 def read_cloud(path: str) -> np.ndarray:
@@ -129,15 +134,27 @@ def main(argv):
     o3d.utility.random.seed(FLAGS.seed)
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     rows = {}
-    real = [read_cloud(os.path.join(FLAGS.real_dir, f"oxford_{n}.bin")) for n in (270, 456)]
-    rows["Oxford (real, 2 clouds)"] = [cloud_stats(c) for c in real]
-    real_ov = overlap(real[0], real[1], REAL_T)
-    ok = 0
-    for _ in range(FLAGS.trials):
-        Y = random_yaw_transform(rng)
-        src = transform_cloud(Y, real[1])
-        ok += success(register(src, real[0]), REAL_T @ np.linalg.inv(Y))
-    real_succ = ok / FLAGS.trials
+    real_paths = [os.path.join(FLAGS.real_dir, f"oxford_{n}.bin") for n in EXAMPLE_INDICES]
+    missing = [p for p in real_paths if not os.path.isfile(p)]
+    if missing and not FLAGS.data:
+        raise UserError(f"{os.path.normpath(missing[0])}: the real example pair is not there and "
+                        "there is no --data; pass --real_dir=FOLDER (the example_data/ folder of "
+                        "the original 3DFeat-Net repository) and/or --data=SYNTHETIC_ROOT "
+                        "(made by experiments.make_synthetic)")
+    if missing:
+        print(f"note: {os.path.normpath(missing[0])} not found: the real example pair is "
+              "skipped (pass --real_dir)", file=sys.stderr)
+    real_succ = real_ov = None
+    if not missing:
+        real = [read_cloud(p) for p in real_paths]
+        rows["Oxford (real, 2 clouds)"] = [cloud_stats(c) for c in real]
+        real_ov = overlap(real[0], real[1], REAL_T)
+        ok = 0
+        for _ in range(FLAGS.trials):
+            Y = random_yaw_transform(rng)
+            src = transform_cloud(Y, real[1])
+            ok += success(register(src, real[0]), REAL_T @ np.linalg.inv(Y))
+        real_succ = ok / FLAGS.trials
     stats_rows, synth_succ, ovs = None, None, []
     if FLAGS.data:
         pairs = synthetic_pairs(FLAGS.data)
@@ -171,8 +188,8 @@ def main(argv):
                  "nn90": "NN spacing, 90 % (m)", "r_xy50": "horizontal radius, median (m)",
                  "points": "points per cloud", "ground": "ground share"}[k]
         print(f"| {label} | " + " | ".join(vals) + " |")
-    succ = [f"{real_succ:.0%} ({FLAGS.trials} random-yaw trials)"]
-    ovl = [f"{real_ov:.0%}"]
+    succ = [] if real_succ is None else [f"{real_succ:.0%} ({FLAGS.trials} random-yaw trials)"]
+    ovl = [] if real_ov is None else [f"{real_ov:.0%}"]
     if synth_succ is not None:
         succ.append(f"{synth_succ:.0%} ({len(ovs)} pairs)")
         ovl.append(f"{np.mean(ovs):.0%}")

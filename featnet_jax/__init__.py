@@ -4,21 +4,27 @@ Weakly supervised 3D keypoint detector and descriptor for Lidar point-cloud regi
 
     import featnet_jax as fj
     variables, config = fj.load_default()          # shipped weights, no download
-    cloud = fj.read_point_cloud("scan.bin")        # (N, 3) float32 points, metres
-    feats = fj.detect_and_describe(variables, cloud.points, config=config)
+    cloud = fj.read_point_cloud("scan.bin")        # (N, 3) float64 points, metres
+    feats = fj.detect_and_describe(variables, cloud.points.astype("float32"), config=config)
+    result = fj.register(fj.read_point_cloud("a.bin").points,
+                         fj.read_point_cloud("b.bin").points, variables, config)
+    result.transform    # (4, 4) float64: a.bin's points into b.bin's frame (VoxelGrid 0.2 m,
+    result.success      # at most 16,384 points: fj.Preparation); False when not trusted
 """
 from featnet_jax.config import FeatNetConfig, RansacConfig
 from featnet_jax.errors import (CheckpointError, DatasetError, PointCloudError,
                                 RegistrationError, UserError)
 from featnet_jax.features import Features
-from featnet_jax.inference import detect_and_describe, nms
-from featnet_jax.io import clean_points, read_point_cloud
+from featnet_jax.inference import detect_and_describe
+from featnet_jax.io import clean_points, load_cloud, read_point_cloud
+from featnet_jax.pipeline import PairRegistration, Preparation, register
 from featnet_jax.pretrained import load_default, load_variables
 from featnet_jax.registration import match_descriptors, ransac, register_features
+from featnet_jax.suppression import nms
 
 __all__ = [
     "FeatNetConfig", "RansacConfig", "UserError", "PointCloudError", "DatasetError",
     "CheckpointError", "RegistrationError", "Features", "detect_and_describe", "nms",
     "read_point_cloud", "clean_points", "load_default", "load_variables", "match_descriptors",
-    "ransac", "register_features",
+    "ransac", "register_features", "load_cloud", "register", "PairRegistration", "Preparation",
 ]

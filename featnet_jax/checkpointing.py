@@ -11,13 +11,18 @@ that step) and the number of steps of the phase. Each phase keeps its last ``kee
 plus the one with the lowest validation FPR@95 (an Orbax ``AnyPreservationPolicy`` of
 ``LatestN`` and ``BestN``). Saves are atomic: a process killed while saving leaves only a
 temporary folder that Orbax ignores, so the latest complete checkpoint stays the one restored.
+
+Validation never uses a test set (:mod:`featnet_jax.datasets.validation_source`): a run without
+a validation set records no FPR@95, and ``which="best"`` then restores its latest checkpoint,
+with a warning.
 """
 from __future__ import annotations
 
 import logging
 import os
+import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -25,12 +30,15 @@ import orbax.checkpoint as ocp
 from flax import serialization
 from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
-from featnet_jax.config import FeatNetConfig
+from featnet_jax.config import PHASES, FeatNetConfig
 from featnet_jax.errors import CheckpointError
 
-PHASES = ("pretrain", "full")
 #: meta key holding the validation FPR@95 of a checkpoint (absent when not validated there).
 METRIC = "fpr95"
+#: Checkpoint choices of :func:`restore_selected` (``export_weights --which``).
+WHICH = ("best", "latest")
+#: ``Selection.selected_by`` when ``"best"`` fell back to the latest checkpoint.
+NO_VALIDATION = "latest, no validated checkpoint"
 
 
 def phase_dir(workdir: str | os.PathLike, phase: str) -> Path:
@@ -149,7 +157,7 @@ def _find_phase_dirs(path: Path) -> list[Path]:
     """Phase checkpoint folders under ``path`` (a workdir, its checkpoints/ or a phase folder),
     the full phase first."""
     for base in (path / "checkpoints", path):
-        found = [base / p for p in ("full", "pretrain") if (base / p).is_dir()]
+        found = [base / p for p in reversed(PHASES) if (base / p).is_dir()]
         if found:
             return found
     if any(c.name.isdigit() for c in path.iterdir()):
@@ -157,19 +165,56 @@ def _find_phase_dirs(path: Path) -> list[Path]:
     return []
 
 
-def restore_variables(workdir: str | os.PathLike, which: str = "best"
-                      ) -> tuple[dict[str, Any], FeatNetConfig]:
-    """Variables and config of a training run: the best checkpoint (lowest validation FPR@95)
-    of its last phase, else its latest.
+class Selection(NamedTuple):
+    """The checkpoint :func:`restore_selected` restored.
+
+    Attributes:
+      directory: the phase folder (``.../checkpoints/full``).
+      step: the step within the phase.
+      selected_by: ``"step"`` (a step folder was given), ``"fpr95"`` (lowest validation
+        FPR@95), ``"latest"`` (asked for), or ``"latest, no validated checkpoint"`` (``"best"``
+        asked for, but the run had no validation, e.g. real Oxford data without ``val_dir``).
+      fpr95: the checkpoint's validation FPR@95, or None.
+    """
+
+    directory: Path
+    step: int
+    selected_by: str
+    fpr95: float | None
+
+
+def _select_step(ckpt: PhaseCheckpointer, which: str) -> tuple[int | None, str]:
+    """``(step, selected_by)`` of one phase (step None when the phase has no checkpoint)."""
+    latest = ckpt.latest_step()
+    if which == "latest" or latest is None:
+        return latest, "latest"
+    best = ckpt.best_step()
+    if best is not None:
+        return best, "fpr95"
+    warnings.warn(f"{ckpt.directory}: which='best' but no checkpoint has a validation FPR@95 "
+                  "(the run had no validation set; see the training config's val_dir); using "
+                  f"the latest, step {latest}", stacklevel=3)
+    return latest, NO_VALIDATION
+
+
+def restore_selected(workdir: str | os.PathLike, which: str = "best"
+                     ) -> tuple[dict[str, Any], FeatNetConfig, Selection]:
+    """Variables and config of a training run's checkpoint, and which one it was.
 
     Args:
       workdir: a training workdir, its ``checkpoints/`` folder, a phase folder, or one step
         folder (``.../full/1200``).
-      which: ``"best"`` (falls back to latest when no checkpoint was validated) or ``"latest"``.
+      which: ``"best"``: the lowest validation FPR@95 of the last phase; when no checkpoint of
+        it was validated (the run had no validation set: selection never uses a test set), the
+        latest, with a warning. ``"latest"``: the latest of the last phase. Ignored for a step
+        folder.
 
     Returns:
-      ``({'params': ..., 'batch_stats': ...}`` of NumPy arrays, ``FeatNetConfig``).
+      ``({'params': ..., 'batch_stats': ...}`` of NumPy arrays, ``FeatNetConfig``,
+      :class:`Selection`).
     """
+    if which not in WHICH:
+        raise CheckpointError(f"which={which!r}: choose one of {', '.join(WHICH)}")
     path = Path(workdir).absolute()
     if not path.is_dir():
         raise CheckpointError(f"{path}: checkpoint folder not found")
@@ -181,10 +226,7 @@ def restore_variables(workdir: str | os.PathLike, which: str = "best"
     for d in dirs:
         ckpt = PhaseCheckpointer(d, async_save=False)
         try:
-            s = step
-            if s is None:
-                s = ckpt.best_step() if which == "best" else None
-                s = ckpt.latest_step() if s is None else s
+            s, by = (step, "step") if step is not None else _select_step(ckpt, which)
             if s is None:
                 continue
             state, meta = ckpt.restore_raw(s)
@@ -194,7 +236,18 @@ def restore_variables(workdir: str | os.PathLike, which: str = "best"
         variables = {"params": ts["params"], "batch_stats": ts.get("batch_stats", {})}
         variables = jax.tree_util.tree_map(np.asarray, variables)
         config = FeatNetConfig.from_dict(meta["model_config"])
-        logging.info("restored %s step %d (phase %s)", d, s, meta.get("phase"))
-        return variables, config
+        logging.info("restored %s step %d (phase %s, by %s)", d, s, meta.get("phase"), by)
+        return variables, config, Selection(d, int(s), by, meta.get(METRIC))
     raise CheckpointError(f"{path}: no training checkpoint found (expected "
                           f"checkpoints/full/<step> or checkpoints/pretrain/<step>)")
+
+
+def restore_variables(workdir: str | os.PathLike, which: str = "best"
+                      ) -> tuple[dict[str, Any], FeatNetConfig]:
+    """Variables and config of a training run: :func:`restore_selected` without the selection.
+
+    ``which="best"`` is the lowest validation FPR@95 of the last phase, else (no validation
+    set) the latest with a warning; ``"latest"`` the latest.
+    """
+    variables, config, _ = restore_selected(workdir, which)
+    return variables, config

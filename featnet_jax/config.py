@@ -10,11 +10,19 @@ import dataclasses
 import json
 from typing import Any
 
+from featnet_jax.errors import UserError
+
 
 DETECTOR_LOSSES = ("weak", "match")
 POSE_WEIGHTINGS = ("uniform", "attention")
 TRAINABLE = ("all", "detector", "descriptor")   # optimizer.trainable: what a run updates
 MATMUL_DTYPES = ("float32", "bfloat16")
+#: training phases, in order (paper Sec. 4): ``pretrain`` (no detector, unrotated clusters),
+#: then ``full``; also the modes of the train step
+PHASES = ("pretrain", "full")
+#: descriptor losses of a training run: the weak triplet loss (paper Eq. 4), the pose-supervised
+#: triplet loss, or both
+LOSSES = ("weak", "pose", "weak+pose")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,7 +53,7 @@ class FeatNetConfig:
       chunk_size: centres processed per chunk at inference (memory bound, no effect on results).
       min_points: fewest valid points a cloud must have to be processed.
       pool_chunk_rows: rows per step of the chunked widest layers in training
-        (``model.pooled_dense``; speed and memory only, no effect on results).
+        (``layers.pooled_dense``; speed and memory only, no effect on results).
       pose_weight: weight of the pose-supervised contrastive term (loss "weak+pose"; not in the
         paper: synthetic data only).
       pose_pos_margin, pose_neg_margin: its margins in descriptor distance (FCGF's 0.1 / 1.4).
@@ -153,3 +161,44 @@ class RansacConfig:
 
     def replace(self, **kwargs: Any) -> "RansacConfig":
         return dataclasses.replace(self, **kwargs)
+
+
+#: Fewest keypoints per cloud registration can use (and a user may ask for): RANSAC's minimal
+#: sample of 3 correspondences.
+MIN_KEYPOINTS = 3
+
+
+def inference_config(config: FeatNetConfig, nms_radius: float | None = None,
+                     beta: float | None = None, max_keypoints: int | None = None,
+                     matmul_dtype: str | None = None) -> FeatNetConfig:
+    """``config`` with the given inference settings replaced (None keeps the config's value).
+
+    Args:
+      nms_radius: r_nms, metres (> 0). beta: attention threshold factor (>= 0).
+      max_keypoints: M (>= :data:`MIN_KEYPOINTS`). matmul_dtype: one of ``MATMUL_DTYPES``.
+    Raises:
+      UserError: a setting out of range, naming it.
+    """
+    kw = {k: v for k, v in dict(nms_radius=nms_radius, beta=beta, max_keypoints=max_keypoints,
+                                 matmul_dtype=matmul_dtype).items() if v is not None}
+    if (kw.get("nms_radius", 1.0) <= 0 or kw.get("beta", 0.0) < 0
+            or kw.get("max_keypoints", MIN_KEYPOINTS) < MIN_KEYPOINTS):
+        raise UserError(f"invalid inference settings {kw}: need nms_radius > 0, beta >= 0, "
+                        f"max_keypoints >= {MIN_KEYPOINTS}")
+    try:
+        return config.replace(**kw)
+    except ValueError as e:   # FeatNetConfig's own checks (e.g. an unknown matmul_dtype)
+        raise UserError(f"invalid inference settings: {e}") from None
+
+
+def ransac_config(threshold: float = RansacConfig.threshold,
+                  max_iterations: int = RansacConfig.max_iterations) -> RansacConfig:
+    """:class:`RansacConfig` with the inlier ``threshold`` (metres, > 0) and the iteration cap
+    ``max_iterations`` (>= 1; ``min_iterations`` is lowered to it when above). Raises
+    :class:`UserError` for values out of range."""
+    if threshold <= 0 or max_iterations < 1:
+        raise UserError(f"invalid RANSAC settings: threshold {threshold} m (> 0 needed), "
+                        f"max_iterations {max_iterations} (>= 1 needed)")
+    base = RansacConfig()
+    return base.replace(threshold=float(threshold), max_iterations=int(max_iterations),
+                        min_iterations=min(base.min_iterations, int(max_iterations)))

@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax
+import numpy as np
 
 
 class Features(NamedTuple):
@@ -31,3 +32,15 @@ class Features(NamedTuple):
     orientations: jax.Array
     mask: jax.Array
     num_valid: jax.Array
+
+
+def to_numpy(features: Features) -> Features:
+    """A :class:`Features` with NumPy fields (from JAX arrays; blocks until they are computed)."""
+    return Features(*(np.asarray(f) for f in features))
+
+
+def valid_rows(features: Features) -> tuple[np.ndarray, np.ndarray]:
+    """The valid rows of ``features``: ``(keypoints (K, 3), descriptors (K, d))`` NumPy arrays,
+    ``K = num_valid`` (padding rows, ``~mask``, dropped)."""
+    m = np.asarray(features.mask, bool)
+    return np.asarray(features.keypoints)[m], np.asarray(features.descriptors)[m]

@@ -3,15 +3,23 @@
 Formats (by extension, case-insensitive):
 
 * ``.bin``: raw float32, row-major, ``cols`` columns (3 ``x y z``, 4 ``x y z reflectance`` as
-  raw KITTI velodyne, or 6 ``x y z nx ny nz`` as the original's Oxford / processed KITTI clouds,
-  the default; REFERENCE.md "Data formats").
+  raw KITTI velodyne, or 6 ``x y z nx ny nz`` as the original's Oxford / processed KITTI clouds;
+  REFERENCE.md "Data formats"); without ``cols`` the count is inferred from the byte count and
+  the data (:mod:`featnet_jax.bin_columns`).
 * ``.npy``: a NumPy array of shape ``(N, C)``, ``C >= 3``, numeric dtype.
 * ``.ply`` / ``.pcd``: read with Open3D; normals (when present) become ``extra``.
+* ``.vtk``: legacy VTK, ASCII or binary, the ``POINTS`` of a ``POLYDATA`` (or unstructured /
+  structured grid) data set (:mod:`featnet_jax.legacy_vtk`; neither Open3D nor meshio reads
+  legacy POLYDATA).
+* ``.las`` / ``.laz``: ASPRS LAS with laspy (``.laz`` through its lazrs backend), the optional
+  extra ``featnet-jax[las]``; scaled coordinates, intensity as ``extra``.
 * ``.csv`` / ``.txt`` / ``.xyz``: text, comma or whitespace separated, ``#`` comments; either a
   header line of column names (``x``, ``y``, ``z`` required, any order, e.g. ETH's CSVs) or
   headerless numeric columns (the first three are ``x y z``).
 
-``read_point_cloud`` returns the file's values unchanged (NaN/Inf included); call
+Coordinates are kept in float64 (float32 files convert exactly), so that georeferenced clouds
+(UTM: ~1e6 m) keep millimetres until a caller subtracts an origin; ``read_point_cloud`` returns
+the file's values unchanged (NaN/Inf included); call
 :func:`clean_points` to drop non-finite rows and enforce a minimum point count.
 Every problem raises :class:`featnet_jax.errors.PointCloudError` naming the file and the problem.
 """
@@ -21,17 +29,21 @@ import os
 import re
 import warnings
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from featnet_jax import legacy_vtk
+from featnet_jax.bin_columns import BIN_COLUMNS, FLOAT32_BYTES, infer_columns
 from featnet_jax.errors import PointCloudError
+from featnet_jax.features import Features, valid_rows
 
-BIN_COLUMNS = (3, 4, 6)
-DEFAULT_BIN_COLUMNS = 6
 TEXT_EXTENSIONS = (".csv", ".txt", ".xyz")
 OPEN3D_EXTENSIONS = (".ply", ".pcd")
-SUPPORTED_EXTENSIONS = (".bin", ".npy") + OPEN3D_EXTENSIONS + TEXT_EXTENSIONS
+LAS_EXTENSIONS = (".las", ".laz")
+SUPPORTED_EXTENSIONS = ((".bin", ".npy") + OPEN3D_EXTENSIONS + (".vtk",) + LAS_EXTENSIONS
+                        + TEXT_EXTENSIONS)
+LAS_EXTRA = "pip install 'featnet-jax[las]'"   # the optional dependencies of .las / .laz
 
 
 class PointCloudWarning(UserWarning):
@@ -42,7 +54,8 @@ class PointCloud(NamedTuple):
     """A point cloud read from a file.
 
     Attributes:
-      points: (N, 3) float32, metres.
+      points: (N, 3) float64, metres, as stored (float32 files convert exactly); cast to
+        float32 (after subtracting an origin, for georeferenced clouds) for the network.
       extra: (N, C - 3) float32 further columns (normals, reflectance, ...) or None.
       path: the file it was read from (str).
     """
@@ -60,31 +73,24 @@ def _split(arr: np.ndarray, path: str) -> PointCloud:
             f"got shape {tuple(arr.shape)}")
     if arr.shape[0] == 0:
         raise PointCloudError(f"{path}: the file holds zero points")
-    arr = np.ascontiguousarray(arr, dtype=np.float32)
-    points = np.ascontiguousarray(arr[:, :3])
-    extra = np.ascontiguousarray(arr[:, 3:]) if arr.shape[1] > 3 else None
+    points = np.ascontiguousarray(arr[:, :3], dtype=np.float64)
+    extra = np.ascontiguousarray(arr[:, 3:], dtype=np.float32) if arr.shape[1] > 3 else None
     return PointCloud(points, extra, path)
 
 
 def _read_bin(path: str, cols: int | None) -> PointCloud:
-    cols = DEFAULT_BIN_COLUMNS if cols is None else cols
-    if cols not in BIN_COLUMNS:
+    if cols is not None and cols not in BIN_COLUMNS:
         raise PointCloudError(
             f"{path}: unsupported column count cols={cols} for a .bin file; "
             f"use one of {list(BIN_COLUMNS)}")
     nbytes = os.path.getsize(path)
-    if nbytes == 0:
-        raise PointCloudError(f"{path}: the file is empty (0 bytes, zero points)")
-    if nbytes % (4 * cols) != 0:
-        fits = [c for c in BIN_COLUMNS if nbytes % (4 * c) == 0]
-        hint = (f"column counts that would fit: {fits} (pass --cols / cols=...)" if fits else
-                f"no column count in {list(BIN_COLUMNS)} fits; the file is truncated or not "
-                "float32 point data")
+    if nbytes % FLOAT32_BYTES:
         raise PointCloudError(
-            f"{path}: byte count {nbytes} is not a multiple of 4 x {cols} columns "
-            f"(float32 x y z ...); {hint}")
-    data = np.fromfile(path, dtype="<f4").reshape(-1, cols)
-    return _split(data, path)
+            f"{path}: byte count {nbytes} is not a multiple of 4 (float32 x y z ...); no column "
+            f"count in {list(BIN_COLUMNS)} fits; the file is truncated or not float32 point data")
+    flat = np.fromfile(path, dtype="<f4")
+    cols = infer_columns(flat, path, cols)
+    return _split(flat.reshape(-1, cols), path)
 
 
 def _read_npy(path: str) -> PointCloud:
@@ -104,7 +110,7 @@ def _read_open3d(path: str) -> PointCloud:
     import open3d as o3d  # imported lazily: only .ply/.pcd need it
 
     pcd = o3d.io.read_point_cloud(path)
-    points = np.asarray(pcd.points, dtype=np.float32)
+    points = np.asarray(pcd.points, dtype=np.float64)
     if points.shape[0] == 0:
         raise PointCloudError(
             f"{path}: zero points read (empty file, or not a valid {Path(path).suffix} "
@@ -112,6 +118,30 @@ def _read_open3d(path: str) -> PointCloud:
     extra = np.asarray(pcd.normals, dtype=np.float32) if pcd.has_normals() else None
     return PointCloud(np.ascontiguousarray(points),
                       None if extra is None else np.ascontiguousarray(extra), path)
+
+
+def _read_vtk(path: str) -> PointCloud:
+    return _split(legacy_vtk.read_points(path), path)
+
+
+def _read_las(path: str) -> PointCloud:
+    try:
+        import laspy  # an optional extra (featnet-jax[las]): imported only for .las / .laz
+    except ImportError:
+        raise PointCloudError(
+            f"{path}: reading LAS/LAZ needs the optional package laspy, which is not installed "
+            f"({LAS_EXTRA}, or pip install laspy lazrs)") from None
+    if Path(path).suffix.lower() == ".laz" and not laspy.LazBackend.detect_available():
+        raise PointCloudError(
+            f"{path}: reading LAZ needs a decompression backend of laspy, and neither lazrs nor "
+            f"laszip is installed ({LAS_EXTRA}, or pip install lazrs)")
+    try:
+        las = laspy.read(path)
+    except (laspy.errors.LaspyException, ValueError, EOFError) as e:
+        raise PointCloudError(f"{path}: not a readable LAS/LAZ file ({e})") from None
+    xyz = np.stack([las.x, las.y, las.z], axis=1)   # scale and offset applied: float64
+    return _split(np.concatenate([xyz, np.asarray(las.intensity, np.float64)[:, None]], axis=1),
+                  path)
 
 
 def _is_number(tok: str) -> bool:
@@ -169,26 +199,29 @@ def read_point_cloud(path: str | os.PathLike, cols: int | None = None) -> PointC
 
     Args:
       path: file path; the format is chosen by extension (see the module docstring).
-      cols: column count of a ``.bin`` file (3, 4 or 6; default 6). Ignored for other formats.
+      cols: column count of a ``.bin`` file (3, 4 or 6; None: inferred, see
+        :func:`featnet_jax.bin_columns.infer_columns`, which also rejects a ``cols`` that the
+        data clearly contradict). Ignored for other formats.
 
     Returns:
-      ``PointCloud(points (N, 3) float32, extra (N, C-3) float32 or None, path)``; values as
+      ``PointCloud(points (N, 3) float64, extra (N, C-3) float32 or None, path)``; values as
       stored (use :func:`clean_points` to drop NaN/Inf rows).
 
     Raises:
-      PointCloudError: missing file, unknown extension, empty file / zero points, a ``.bin``
-        byte count that does not fit ``cols``, wrong dtype or shape, unparsable text.
+      PointCloudError: missing file, a directory, unknown extension, empty file / zero points,
+        a ``.bin`` byte count that does not fit ``cols`` or a column count that cannot be
+        settled, wrong dtype or shape, unparsable text, a missing optional reader (LAS/LAZ).
     """
     path = os.fspath(path)
     ext = Path(path).suffix.lower()
-    if ext not in SUPPORTED_EXTENSIONS:
-        raise PointCloudError(
-            f"{path}: unknown point cloud extension '{ext or '(none)'}'; supported: "
-            f"{', '.join(SUPPORTED_EXTENSIONS)}")
     if not os.path.exists(path):
         raise PointCloudError(f"{path}: no such file")
     if os.path.isdir(path):
         raise PointCloudError(f"{path}: is a directory, not a point cloud file")
+    if ext not in SUPPORTED_EXTENSIONS:
+        raise PointCloudError(
+            f"{path}: unknown point cloud extension '{ext or '(none)'}'; supported: "
+            f"{', '.join(SUPPORTED_EXTENSIONS)}")
     if os.path.getsize(path) == 0:
         raise PointCloudError(f"{path}: the file is empty (0 bytes, zero points)")
     try:
@@ -198,6 +231,10 @@ def read_point_cloud(path: str | os.PathLike, cols: int | None = None) -> PointC
             return _read_npy(path)
         if ext in OPEN3D_EXTENSIONS:
             return _read_open3d(path)
+        if ext == ".vtk":
+            return _read_vtk(path)
+        if ext in LAS_EXTENSIONS:
+            return _read_las(path)
         return _read_text(path)
     except PermissionError as e:
         raise PointCloudError(f"{path}: cannot be read ({e.strerror})") from None
@@ -243,10 +280,67 @@ def clean_points(points: np.ndarray, extra: np.ndarray | None, path: str | os.Pa
 
 
 def write_bin(path: str | os.PathLike, array: np.ndarray) -> None:
-    """Write an ``(N, C)`` array as raw float32 row-major ``.bin`` (creates parent folders)."""
+    """Write an ``(N, C)`` array as raw little-endian float32 row-major ``.bin``: the project's
+    one ``.bin`` writer (clouds, features, the dataset layouts, the simulator).
+
+    The file is written atomically (a temporary file in the same folder, then ``os.replace``),
+    so an interrupted run never leaves a truncated file under its final name; parent folders are
+    created.
+
+    Args:
+      path: the ``.bin`` file.
+      array: (N, C) numbers, e.g. ``x y z`` metres then per-point columns.
+
+    Raises:
+      PointCloudError: ``array`` is not two-dimensional.
+    """
     array = np.asarray(array)
     if array.ndim != 2:
         raise PointCloudError(f"{os.fspath(path)}: write_bin expects an (N, C) array, got shape "
                               f"{array.shape}")
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    np.ascontiguousarray(array, dtype="<f4").tofile(os.fspath(path))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")   # per process: parallel writers
+    np.ascontiguousarray(array, dtype="<f4").tofile(tmp)
+    os.replace(tmp, path)
+
+
+def load_cloud(path: str | os.PathLike, cols: int | None = None, min_points: int = 1
+               ) -> np.ndarray:
+    """A point cloud file (any format of :func:`read_point_cloud`) as the network takes it.
+
+    NaN/Inf rows are dropped with a :class:`PointCloudWarning` (:func:`clean_points`).
+
+    Args:
+      path: the file. cols: columns of a float32 ``.bin`` (None: 6).
+      min_points: fewest valid points required (pass ``FeatNetConfig.min_points``).
+    Returns:
+      ``(N, 3)`` float32 C-contiguous points, metres.
+    Raises:
+      PointCloudError: unreadable file, or fewer than ``min_points`` valid points.
+    """
+    pc = read_point_cloud(path, cols=cols)
+    points, _ = clean_points(pc.points, pc.extra, pc.path, min_points=min_points)
+    return np.ascontiguousarray(points, np.float32)
+
+
+def features_array(features: Features) -> np.ndarray:
+    """Valid rows of ``features`` as float32 ``(K, 3 + d)``: ``x y z f_1 .. f_d`` (the
+    original's output format of keypoints and descriptors)."""
+    keypoints, descriptors = valid_rows(features)
+    return np.concatenate([keypoints, descriptors], axis=1).astype(np.float32)
+
+
+def save_features(out_dir: str | os.PathLike, features: Sequence[Features],
+                  names: Sequence[str]) -> list[str]:
+    """Write each cloud's features to ``out_dir/<stem of name>.bin`` (:func:`features_array`
+    rows, float32); clashing stems get ``_0``, ``_1`` suffixes. Returns the paths written."""
+    stems = [Path(n).stem for n in names]
+    if len(set(stems)) < len(stems):
+        stems = [f"{s}_{i}" for i, s in enumerate(stems)]
+    paths = []
+    for f, stem in zip(features, stems):
+        path = os.path.join(out_dir, f"{stem}.bin")
+        write_bin(path, features_array(f))
+        paths.append(path)
+    return paths

@@ -2,7 +2,10 @@
 
 Both networks act on grouped clusters ``(..., M, nsample, 3)`` of normalised coordinates
 ``(p - c) / r``. Every layer is a shared per-point (1x1-conv) ``Dense`` followed by BatchNorm and
-(mostly) ReLU, built from one block, :class:`SharedMLP`.
+(mostly) ReLU, built from one block, :class:`SharedMLP`. :meth:`FeatNet.orient_and_describe` is
+the one "rotate into the canonical frame, then describe" step that inference, training and
+evaluation share; :func:`detect_all_points` is the detector with every point of a cloud as a
+centre (inference), on weights with BatchNorm folded in, beside the parameter names it reads.
 
 Implementation notes (no effect on the function computed):
 - A ``Dense`` directly followed by BatchNorm has no bias: BN subtracts the batch mean, so such a
@@ -18,218 +21,26 @@ Implementation notes (no effect on the function computed):
   sorted by occupancy into tiers of fewer slots, each slot weighted by the dense slots it stands
   for (copies of a cluster's first point fill the rest of the dense layout): same BatchNorm
   moments, pools and outputs on fewer rows.
-- Every per-point product goes through :func:`matmul`, which with ``matmul_dtype="bfloat16"``
-  rounds its operands to bfloat16 and accumulates in float32 (forward and backward).
+- Every per-point product goes through :func:`featnet_jax.layers.matmul`, which with
+  ``matmul_dtype="bfloat16"`` rounds its operands to bfloat16 and accumulates in float32
+  (forward and backward); the pooled widest layers in training go through
+  :func:`featnet_jax.layers.pooled_dense`.
 """
 from __future__ import annotations
 
-import functools
-import math
-from typing import NamedTuple, Sequence
+from typing import Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from featnet_jax.config import FeatNetConfig
-from featnet_jax.packing import Tiers
+from featnet_jax.grouping import rotate_z
+from featnet_jax.layers import PooledMoments, matmul, pooled_dense, pooled_dense_tiers
+from featnet_jax.orientation import cluster_angles
+from featnet_jax.packing import Tiers, rotate_tiers, unpack
 
 _INIT = nn.initializers.variance_scaling(2.0, "fan_in", "truncated_normal")  # He init
-# products with fewer input channels (the first layer, on x y z) stay float32 under a bfloat16
-# matmul_dtype: nothing to gain, and the coordinates keep their precision
-MIN_BF16_INPUTS = 16
-
-
-@jax.custom_vjp
-def _matmul_bf16(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    return jnp.dot(x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16),
-                   preferred_element_type=jnp.float32)
-
-
-def _matmul_bf16_fwd(x, kernel):
-    xb, kb = x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16)
-    return jnp.dot(xb, kb, preferred_element_type=jnp.float32), (xb, kb)
-
-
-def _matmul_bf16_bwd(res, g):
-    xb, kb = res
-    gb = g.astype(jnp.bfloat16)
-    # contractions written as dot_general, without materialising kb.T / xb.T
-    dx = jax.lax.dot_general(gb, kb, (((1,), (1,)), ((), ())),
-                             preferred_element_type=jnp.float32)
-    dk = jax.lax.dot_general(xb, gb, (((0,), (0,)), ((), ())),
-                             preferred_element_type=jnp.float32)
-    return dx, dk
-
-
-_matmul_bf16.defvjp(_matmul_bf16_fwd, _matmul_bf16_bwd)
-
-
-def matmul(x: jax.Array, kernel: jax.Array, dtype: str = "float32") -> jax.Array:
-    """``x (R, C_in) @ kernel (C_in, C_out) -> (R, C_out)`` float32.
-
-    ``dtype="bfloat16"``: mixed precision (Micikevicius et al., ICLR 2018; bfloat16 as on TPUs):
-    both operands are rounded to bfloat16 and the products accumulated in float32; the backward
-    pass does the same with the cotangent rounded to bfloat16 (dx = g W^T, dW = x^T g). The
-    inputs' float32 values are otherwise untouched. Products with fewer than
-    ``MIN_BF16_INPUTS`` input channels stay float32.
-    """
-    if dtype == "float32" or x.shape[-1] < MIN_BF16_INPUTS:
-        return x @ kernel
-    if dtype == "bfloat16":
-        return _matmul_bf16(x, kernel)
-    raise ValueError(f"matmul dtype must be 'float32' or 'bfloat16', got {dtype!r}")
-
-
-class PooledMoments(NamedTuple):
-    """What a pooled BatchNorm layer needs of its input ``y (..., P, C)``.
-
-    max, min: (..., C) over the P points of each group; mean, meansq: (C,) ``E[y]`` and
-    ``E[y^2]`` over all rows.
-    """
-
-    max: jax.Array
-    min: jax.Array
-    mean: jax.Array
-    meansq: jax.Array
-
-
-def _chunk_product(xc, kernel, tc, dtype):
-    """``y (per, P, C_out) = xc (per, P, C_in) @ kernel + tc (per, C_out)`` per group, and the
-    pullback of the product."""
-    per, p, c_in = xc.shape
-    y, pullback = jax.vjp(lambda a, k: matmul(a, k, dtype), xc.reshape(per * p, c_in), kernel)
-    return y.reshape(per, p, -1) + tc[:, None, :], pullback
-
-
-def _chunk_weights(wc, per_row):
-    """(per, P, 1) row weights: ``wc`` itself, or its first column (0/1 per group: padding)."""
-    return (wc if per_row else wc[:, :1])[..., None]
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5))
-def _pooled_chunk(xc, kernel, tc, wc, dtype, per_row):
-    """(max (per, C_out), min, sum of w*y (C_out,), sum of w*y^2) of ``y`` =
-    :func:`_chunk_product` of one chunk; ``wc (per, P)`` row weights (``per_row``) or 0/1 per
-    group. Custom gradient: the backward pass recomputes ``y`` (one product, not stored) and
-    forms its cotangent in one pass: ``w (g1 + 2 g2 y)`` plus the max/min cotangents shared
-    equally by tied entries, as ``jnp.max``'s own gradient does."""
-    return _pooled_chunk_fwd(xc, kernel, tc, wc, dtype, per_row)[0]
-
-
-def _pooled_chunk_fwd(xc, kernel, tc, wc, dtype, per_row):
-    y, _ = _chunk_product(xc, kernel, tc, dtype)
-    mx, mn = jnp.max(y, axis=1), jnp.min(y, axis=1)
-    if per_row:
-        s1 = jnp.einsum("gp,gpc->c", wc, y)
-        s2 = jnp.einsum("gp,gpc->c", wc, y * y)
-    else:   # wc is 0/1 per group (padding): weight the per-group sums
-        wg = wc[:, 0]
-        s1 = jnp.einsum("g,gc->c", wg, jnp.sum(y, axis=1))
-        s2 = jnp.einsum("g,gc->c", wg, jnp.sum(y * y, axis=1))
-    return (mx, mn, s1, s2), (xc, kernel, tc, wc, mx, mn)
-
-
-def _pooled_chunk_bwd(dtype, per_row, res, g):
-    xc, kernel, tc, wc, mx, mn = res
-    gmx, gmn, g1, g2 = g
-    y, pullback = _chunk_product(xc, kernel, tc, dtype)
-    at_max = y == mx[:, None, :]
-    at_min = y == mn[:, None, :]
-    share_max = gmx / jnp.sum(at_max, axis=1, dtype=jnp.float32)     # ties share the cotangent
-    share_min = gmn / jnp.sum(at_min, axis=1, dtype=jnp.float32)
-    dy = (_chunk_weights(wc, per_row) * (g1 + 2.0 * g2 * y)
-          + jnp.where(at_max, share_max[:, None, :], 0.0)
-          + jnp.where(at_min, share_min[:, None, :], 0.0))
-    dx, dk = pullback(dy.reshape(-1, dy.shape[-1]))
-    return dx.reshape(xc.shape), dk, jnp.sum(dy, axis=1), jnp.zeros_like(wc)
-
-
-_pooled_chunk.defvjp(_pooled_chunk_fwd, _pooled_chunk_bwd)
-
-
-def _pooled_sums(x, kernel, group_term, weights, chunk_rows, dtype):
-    """(max (G, C), min, sum of w*y (C,), sum of w*y^2, sum of w) of
-    ``y = x (G, P, C_in) @ kernel (+ group_term (G, C_out))``, chunked (:func:`_pooled_chunk`);
-    ``weights (G, P)`` or None (every row once)."""
-    g, p, c_in = x.shape
-    c_out = kernel.shape[-1]
-    tg = (jnp.zeros((g, c_out), jnp.float32) if group_term is None else group_term)
-    w = jnp.ones((g, p), jnp.float32) if weights is None else weights.astype(jnp.float32)
-    per = max(1, min(g, chunk_rows // max(p, 1)))
-    n_chunks = -(-g // per)
-    pad = n_chunks * per - g
-    if pad:  # padded groups are zero-weighted in the moments and cut from the pools
-        x = jnp.pad(x, ((0, pad), (0, 0), (0, 0)))
-        tg = jnp.pad(tg, ((0, pad), (0, 0)))
-        w = jnp.pad(w, ((0, pad), (0, 0)))
-    xs = x.reshape(n_chunks, per, p, c_in)
-    ts = tg.reshape(n_chunks, per, c_out)
-    ws = w.reshape(n_chunks, per, p)
-    per_row = weights is not None
-
-    def body(carry, inp):
-        xc, tc, wc = inp
-        mx, mn, s1, s2 = _pooled_chunk(xc, kernel, tc, wc, dtype, per_row)
-        return (carry[0] + s1, carry[1] + s2), (mx, mn)
-
-    zero = jnp.zeros((c_out,), jnp.float32)
-    (s1, s2), (mx, mn) = jax.lax.scan(body, (zero, zero), (xs, ts, ws))
-    mx = mx.reshape(n_chunks * per, c_out)[:g]
-    mn = mn.reshape(n_chunks * per, c_out)[:g]
-    total = jnp.float32(g * p) if weights is None else jnp.sum(w)
-    return mx, mn, s1, s2, total
-
-
-def pooled_dense(x: jax.Array, kernel: jax.Array, group_term: jax.Array | None = None,
-                 chunk_rows: int = 4096, dtype: str = "float32",
-                 weights: jax.Array | None = None) -> PooledMoments:
-    """Max/min over the points and batch moments of ``y = x @ kernel (+ group_term)``, chunked.
-
-    ``y`` (the widest activation of both networks, e.g. 18 clouds x 512 clusters x 64 points x
-    256 channels = 604 MB in the paper's train step) is only ever used through a max-pool and
-    BatchNorm's batch statistics, so it is computed ``chunk_rows`` rows at a time in a
-    ``lax.scan`` whose body is rematerialised in the backward pass: each chunk stays in cache and
-    the full tensor is never written. Same function as the direct computation (tested).
-
-    Args:
-      x: (..., P, C_in) per-point features.
-      kernel: (C_in, C_out).
-      group_term: optional (..., C_out) added to every point of its group (the descriptor's
-        ``pooled @ W[64:]`` half of the concat layer).
-      chunk_rows: rows (points) per scan step, rounded down to whole groups (no effect on the
-        result).
-      dtype: operand type of the product (:func:`matmul`).
-      weights: optional (..., P) weight of each row in the moments (``packing.Tiers``); None:
-        every row once.
-
-    Returns:
-      PooledMoments with max/min (..., C_out) and mean/meansq (C_out,).
-    """
-    lead, p, c_in = x.shape[:-2], x.shape[-2], x.shape[-1]
-    c_out = kernel.shape[-1]
-    g = math.prod(lead)
-    mx, mn, s1, s2, total = _pooled_sums(
-        x.reshape(g, p, c_in), kernel,
-        None if group_term is None else group_term.reshape(g, c_out),
-        None if weights is None else weights.reshape(g, p), chunk_rows, dtype)
-    return PooledMoments(mx.reshape(lead + (c_out,)), mn.reshape(lead + (c_out,)),
-                         s1 / total, s2 / total)
-
-
-def pooled_dense_tiers(x: Tiers, kernel: jax.Array,
-                       group_terms: Sequence[jax.Array] | None = None,
-                       chunk_rows: int = 4096, dtype: str = "float32") -> PooledMoments:
-    """:func:`pooled_dense` over all tiers of ``x``: max/min (G, C_out) in tier order, moments
-    over the rows of the dense layout. ``group_terms``: one (n_t, C_out) per tier, or None."""
-    weights = [None] * len(x.sizes) if x.weights is None else x.parts(x.weights)
-    outs = [_pooled_sums(p, kernel, None if group_terms is None else group_terms[i],
-                         weights[i], chunk_rows, dtype)
-            for i, p in enumerate(x.parts())]
-    total = sum(o[4] for o in outs)
-    return PooledMoments(jnp.concatenate([o[0] for o in outs]),
-                         jnp.concatenate([o[1] for o in outs]),
-                         sum(o[2] for o in outs) / total, sum(o[3] for o in outs) / total)
 
 
 class BatchNorm(nn.Module):
@@ -460,9 +271,147 @@ class FeatNet(nn.Module):
         clusters -> (G, d), in tier order)."""
         return self.descriptor(grouped_canonical, train)
 
+    def orient_and_describe(self, grouped: jax.Array, counts: jax.Array | None,
+                            learned: jax.Array | None, train: bool = False, rotate: bool = True,
+                            tiers: Tiers | None = None, order: jax.Array | None = None):
+        """Each cluster turned into its canonical frame about z, then described (Sec. 3.2).
+
+        The angle is :func:`~featnet_jax.orientation.cluster_angles` with
+        ``config.orientation`` (the detector's learned orientation, or the cluster's principal
+        axis), and the cluster is rotated by ``R(-angle)`` before the descriptor, which makes the
+        descriptor invariant to yaw. The one home of this step: inference, training, the
+        baselines' ``describe_at`` and cluster validation all call it.
+
+        Args:
+          grouped: (..., M, ns, 3) clusters ``(p - c) / r`` in the cloud's frame.
+          counts: optional (..., M) int in-radius points of each cluster (the first ``counts``
+            of ``ns`` slots; used by ``"pca"``); None: all ``ns``.
+          learned: (..., M) detector orientation, radians; None is allowed where it is not
+            used (``config.orientation="pca"``, or ``rotate=False``).
+          train: BatchNorm on batch statistics (training) or running ones.
+          rotate: False: the clusters are described as they are and the angles are zeros (the
+            pretraining phase; ``config.use_rotation=False``).
+          tiers, order: optionally the same clusters packed by occupancy
+            (``packing.pack_clusters`` of ``grouped`` flattened to (G, ns, 3); ``order`` (G,) its
+            tier order): the rotated tiers are described instead of the dense layout (the same
+            descriptors on fewer rows).
+
+        Returns:
+          angles (..., M) float32 radians, descriptors (..., M, d) unit norm (cluster order).
+        """
+        if rotate:
+            angles = cluster_angles(learned, grouped, counts, self.config.orientation)
+        else:
+            angles = jnp.zeros(grouped.shape[:-2], jnp.float32)
+        if tiers is None:
+            canonical = rotate_z(grouped, -angles[..., None]) if rotate else grouped
+            return angles, self.describe(canonical, train)
+        packed = rotate_tiers(tiers, angles.reshape(-1)[order]) if rotate else tiers
+        desc = unpack(self.describe(packed, train), order)
+        return angles, desc.reshape(grouped.shape[:-2] + desc.shape[-1:])
+
     def __call__(self, grouped: jax.Array, train: bool = False):
         """Both networks on the same (unrotated) clusters (used by ``init``).
 
         Returns (attention (..., M), orientation (..., M), descriptors (..., M, d))."""
         att, ori = self.detect(grouped, train)
         return att, ori, self.describe(grouped, train)
+
+
+# ----------------------------------------------------------------------------------------------
+# The detector on every point of a cloud (inference mode, BatchNorm folded into the weights)
+# ----------------------------------------------------------------------------------------------
+
+def _fold(params, stats, name, i, eps):
+    """``SharedMLP`` ``name``'s ``dense_i`` followed by ``bn_i`` (running statistics) ->
+    (W (c_in, c_out), b (c_out,)) with ``BN(x W) = x W' + b``."""
+    w = params[name][f"dense_{i}"]["kernel"]
+    bn, st = params[name][f"bn_{i}"], stats[name][f"bn_{i}"]
+    mul = bn["scale"] * jax.lax.rsqrt(st["var"] + eps)
+    return w * mul[None, :], bn["bias"] - st["mean"] * mul
+
+
+def _detector_layers(variables, config: FeatNetConfig):
+    """The :class:`Detector`'s weights with BatchNorm folded in (inference mode): per-point
+    layers, head layers (lists of (W, b)), attention and orientation heads (W, b)."""
+    p = variables["params"]["detector"]
+    st = variables["batch_stats"]["detector"]
+    eps = config.bn_epsilon
+    point = [_fold(p, st, "point_mlp", i, eps) for i in range(len(config.detector_mlp))]
+    head = [_fold(p, st, "head_mlp", i, eps) for i in range(len(config.detector_head))]
+    att = (p["attention"]["kernel"], p["attention"]["bias"])
+    ori = (p["orientation"]["kernel"], p["orientation"]["bias"])
+    return point, head, att, ori
+
+
+def _detector_chunk(table, centre_ids, idx, point, head, att, ori, dtype="float32"):
+    """Detector for C centres whose balls are ``idx (C, ns)``; ``table (N, c1)`` = first layer;
+    ``dtype``: operand type of the per-point products (``config.matmul_dtype``).
+
+    Returns attention (C,) and orientation (C,) radians.
+    """
+    c, ns = idx.shape
+    b0 = point[0][1]
+    h = table[idx] - table[centre_ids][:, None, :] + b0                  # (C, ns, c1) pre-act.
+    if len(point) == 1:
+        h = jax.nn.relu(jnp.max(h, axis=1))
+    else:
+        h = jax.nn.relu(h).reshape(c * ns, -1)
+        for w, b in point[1:-1]:
+            h = jax.nn.relu(matmul(h, w, dtype) + b)
+        w, b = point[-1]
+        # max over the points commutes with the monotone (+ b, ReLU) of the last layer
+        h = jax.nn.relu(jnp.max(matmul(h, w, dtype).reshape(c, ns, -1), axis=1) + b)
+    for w, b in head:
+        h = jax.nn.relu(h @ w + b)
+    a = jax.nn.softplus(h @ att[0] + att[1])[:, 0]
+    v = h @ ori[0] + ori[1]
+    return a, jnp.arctan2(v[:, 1], v[:, 0])
+
+
+_DETECTOR_TILE = 128  # centres per detector step (at most config.chunk_size)
+
+
+def detect_all_points(variables: dict, points: jax.Array, indices: jax.Array,
+                      config: FeatNetConfig) -> tuple[jax.Array, jax.Array]:
+    """Detector attention and orientation with every point of a cloud as a cluster centre.
+
+    The function of :meth:`FeatNet.detect` (inference mode) on
+    ``grouping.group_points(points, points, indices, config.radius)``, up to float rounding
+    (tests/test_inference.py), computed without forming the grouped clusters:
+
+    - BatchNorm is folded into the weights (running statistics: ``BN(x W) = x (W * mul) + b``);
+    - the first layer is affine in the grouped coordinates ``(p - c) / r``, so it is computed
+      once per point as ``A(p) = p W1 / r`` and gathered: ``A(p) - A(c) + b1``;
+    - the per-point MLP is then two large matrix products per tile of centres (products in
+      ``config.matmul_dtype``); ``max`` over the points commutes with the monotone
+      ``bias + ReLU`` of the last layer, which is applied after pooling.
+
+    Args:
+      variables: ``{'params', 'batch_stats'}`` of :class:`FeatNet`.
+      points: (N, 3) float32, metres; best centred on the cloud (``A(p) - A(c)`` then loses
+        less to rounding; the result does not otherwise depend on the origin).
+      indices: (N, nsample) int32, the ball of every point
+        (``grouping.ball_query(points, points, config.radius, config.nsample)``).
+      config: the model's :class:`FeatNetConfig`.
+
+    Returns:
+      attention (N,) float32 >= 0 and orientation (N,) float32 radians.
+    """
+    n = points.shape[0]
+    point, head, att, ori = _detector_layers(variables, config)
+    w0 = point[0][0] * (1.0 / config.radius)                              # (3, c1)
+    # first layer, affine in (p - c) / r: A(p) - A(c), with A(p) = p W0 / r (per coordinate)
+    table = (points[:, 0:1] * w0[0] + points[:, 1:2] * w0[1]
+             + points[:, 2:3] * w0[2])                                    # (N, c1)
+    # small tiles keep each tile's activations (tile * nsample rows) in cache: on a 2-core
+    # Xeon, 128 centres ran ~2x faster than 2048 (benchmarks/inference.py)
+    c = max(1, min(config.chunk_size, _DETECTOR_TILE, n))
+    n_chunks = -(-n // c)
+    pad = n_chunks * c - n
+    ids = jnp.arange(n + pad, dtype=jnp.int32) % n
+    idx_p = jnp.maximum(jnp.concatenate([indices, indices[:pad]]) if pad else indices, 0)
+    fn = lambda a: _detector_chunk(table, a[0], a[1], point, head, att, ori,
+                                   config.matmul_dtype)
+    a, o = jax.lax.map(fn, (ids.reshape(n_chunks, c), idx_p.reshape(n_chunks, c, -1)))
+    return a.reshape(-1)[:n], o.reshape(-1)[:n]

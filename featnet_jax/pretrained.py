@@ -13,7 +13,6 @@ Problems raise :class:`featnet_jax.errors.CheckpointError` naming the path and t
 """
 from __future__ import annotations
 
-import importlib
 import json
 import os
 from pathlib import Path
@@ -26,6 +25,7 @@ from flax import serialization
 
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.errors import CheckpointError
+from featnet_jax.model import FeatNet
 
 WEIGHTS_FILE = "default.msgpack"
 CONFIG_FILE = "default_config.json"
@@ -117,8 +117,6 @@ def check_variables(variables: dict[str, Any], config: FeatNetConfig, source: st
 
     Uses ``jax.eval_shape`` of the model's ``init`` (no computation).
     """
-    from featnet_jax.model import FeatNet  # local: keeps this module light to import
-
     dummy = jax.ShapeDtypeStruct((1, config.nsample, 3), jnp.float32)
     expected = jax.eval_shape(lambda x: FeatNet(config).init(jax.random.key(0), x, False),
                               dummy)
@@ -149,7 +147,9 @@ def load_variables(path: str | os.PathLike, check: bool = True
     Args:
       path: a weights directory (with ``default.msgpack`` + ``default_config.json``), a
         ``.msgpack`` file (its config is ``<stem>_config.json`` beside it), or an Orbax
-        checkpoint folder of a training run (read by ``featnet_jax.checkpointing``).
+        checkpoint folder of a training run (read by ``featnet_jax.checkpointing``: its best
+        checkpoint by validation FPR@95, or its latest, with a warning, when the run had no
+        validation set; a step folder gives that step).
       check: verify that names and shapes fit ``FeatNet(config)``.
 
     Returns:
@@ -179,15 +179,13 @@ def load_variables(path: str | os.PathLike, check: bool = True
 
 
 def _load_training_checkpoint(path: Path, check: bool):
+    # lazy: checkpointing imports Orbax (~0.3 s), needed only for training workdirs, not for
+    # the shipped weights every command line loads
+    from featnet_jax import checkpointing
+
     try:
-        checkpointing = importlib.import_module("featnet_jax.checkpointing")
-    except ImportError:
-        checkpointing = None
-    if checkpointing is None or not hasattr(checkpointing, "restore_variables"):
-        raise CheckpointError(f"{path}: no {WEIGHTS_FILE} in this directory (and training "
-                              "checkpoints cannot be read here)")
-    try:
-        variables, config = checkpointing.restore_variables(path)
+        # best by validation FPR@95; the latest, with a warning, for a run without validation
+        variables, config = checkpointing.restore_variables(path, which="best")
     except CheckpointError as e:
         raise CheckpointError(f"{path}: no {WEIGHTS_FILE} here, and not a training "
                               f"checkpoint either: {e}") from None
@@ -210,5 +208,28 @@ def load_default(check: bool = True) -> tuple[dict[str, Any], FeatNetConfig]:
     return load_variables(DEFAULT_WEIGHTS_DIR, check=check)
 
 
-__all__ = ["save_variables", "load_variables", "load_default", "read_metadata",
+#: How :func:`load_model` describes the shipped weights.
+DEFAULT_WEIGHTS_NAME = "shipped default (featnet_jax/weights)"
+
+
+def load_model(checkpoint: str | os.PathLike | None = None
+               ) -> tuple[dict[str, Any], FeatNetConfig, str]:
+    """The weights a command line was given: the shipped ones (``checkpoint`` None), or
+    ``checkpoint`` (a ``.msgpack`` file, a weights folder or a training workdir of Orbax
+    checkpoints, see :func:`load_variables`).
+
+    Returns ``(variables, config, description)``, the description naming the weights for
+    reports. Raises :class:`CheckpointError` when ``checkpoint`` does not exist or is unusable.
+    """
+    if checkpoint is None:
+        variables, config = load_default()
+        return variables, config, DEFAULT_WEIGHTS_NAME
+    if not os.path.exists(checkpoint):
+        raise CheckpointError(f"{checkpoint}: no such checkpoint file or folder (pass a .msgpack "
+                              "file, a weights folder or a training workdir)")
+    variables, config = load_variables(checkpoint)
+    return variables, config, os.fspath(checkpoint)
+
+
+__all__ = ["save_variables", "load_variables", "load_default", "load_model", "read_metadata",
            "check_variables", "WEIGHTS_FILE", "CONFIG_FILE", "DEFAULT_WEIGHTS_DIR"]

@@ -44,8 +44,8 @@ def check_batch_size(batch_size: int, mesh: Mesh) -> None:
     n = mesh.devices.size
     if batch_size % n:
         raise UserError(
-            f"batch_size {batch_size} is not divisible by the {n} devices of the mesh; set "
-            f"--config.batch_size to a multiple of {n}")
+            f"batch_size {batch_size} is not divisible by the {n} devices of the mesh; pass "
+            f"--set batch_size=N with N a multiple of {n}")
 
 
 def process_batch_slice(batch_size: int) -> slice:

@@ -29,17 +29,12 @@ import jax.numpy as jnp
 import optax
 from flax.training import train_state
 
-from featnet_jax.config import TRAINABLE, FeatNetConfig
-from featnet_jax.grouping import ball_query, group_points, rotate_z
+from featnet_jax.config import LOSSES, PHASES, TRAINABLE, FeatNetConfig
+from featnet_jax.grouping import ball_query, group_points
 from featnet_jax.loss import alignment_triplet_loss, matchability_loss, pose_contrastive_loss
 from featnet_jax.model import FeatNet
-from featnet_jax.orientation import cluster_angles
-from featnet_jax.packing import TierSizes, Tiers, pack_clusters, rotate_tiers, unpack
+from featnet_jax.packing import TierSizes, Tiers, pack_clusters, unpack
 from featnet_jax.sampling import farthest_point_sample
-
-MODES = ("pretrain", "full")
-LOSSES = ("weak", "pose", "weak+pose")
-
 
 class TrainState(train_state.TrainState):
     """flax TrainState plus the BatchNorm running statistics."""
@@ -73,31 +68,25 @@ def _clusters(points, centres, key, config):
     return group_points(points, centres, idx, config.radius), cnt
 
 
-def _forward(module: FeatNet, grouped, counts, use_detector: bool, orientation: str):
-    """grouped (C, K, ns, 3), counts (C, K) -> attention (C, K) or None, angle (C, K) or None,
-    descriptors (C, K, d)."""
-    if not use_detector:
-        return None, None, module.describe(grouped, True)
-    att, learned = module.detect(grouped, True)
-    ang = cluster_angles(learned, grouped, counts, orientation)
-    # rotate each cluster by R(-angle) into its canonical frame (REFERENCE.md Descriptor)
-    return att, ang, module.describe(rotate_z(grouped, -ang[..., None]), True)
+def _forward(module: FeatNet, grouped, counts, use_detector: bool):
+    """grouped (C, K, ns, 3), counts (C, K) -> attention (C, K) or None (pretraining), angle
+    (C, K) radians (zeros in pretraining), descriptors (C, K, d): the detector, then each
+    cluster rotated into its canonical frame and described (``FeatNet.orient_and_describe``)."""
+    att, learned = module.detect(grouped, True) if use_detector else (None, None)
+    ang, desc = module.orient_and_describe(grouped, counts, learned, True, rotate=use_detector)
+    return att, ang, desc
 
 
-def _forward_tiers(module: FeatNet, tiers: Tiers, order, grouped, counts, use_detector: bool,
-                   orientation: str):
+def _forward_tiers(module: FeatNet, tiers: Tiers, order, grouped, counts, use_detector: bool):
     """:func:`_forward` on the clusters packed by occupancy (``packing.pack_clusters`` of the
     flattened ``grouped``, ``counts``): the same outputs, in cluster order."""
-    shape = counts.shape
-    if not use_detector:
-        desc = unpack(module.describe(tiers, True), order)
-        return None, None, desc.reshape(shape + desc.shape[-1:])
-    att, learned = module.detect(tiers, True)
-    att = unpack(att, order).reshape(shape)
-    ang = cluster_angles(unpack(learned, order).reshape(shape), grouped, counts, orientation)
-    desc = module.describe(rotate_tiers(tiers, ang.reshape(-1)[order]), True)
-    desc = unpack(desc, order)
-    return att, ang, desc.reshape(shape + desc.shape[-1:])
+    att = learned = None
+    if use_detector:
+        att, learned = (unpack(a, order).reshape(counts.shape)
+                        for a in module.detect(tiers, True))
+    ang, desc = module.orient_and_describe(grouped, counts, learned, True, rotate=use_detector,
+                                           tiers=tiers, order=order)
+    return att, ang, desc
 
 
 def batch_clusters(batch: dict[str, jax.Array], key: jax.Array, config: FeatNetConfig,
@@ -140,6 +129,123 @@ def batch_cluster_counts(batch: dict[str, jax.Array], key: jax.Array, config: Fe
     return batch_clusters(batch, key, config, use_pose)["counts"]
 
 
+def _loss_terms(where: str, config: FeatNetConfig, mode: str, loss: str
+                ) -> tuple[bool, bool, bool]:
+    """``(use_weak, use_pose, use_match)`` of a step in ``mode`` (:data:`PHASES`) with ``loss``
+    (:data:`LOSSES`); ValueError (prefixed by ``where``) for a bad combination."""
+    if mode not in PHASES:
+        raise ValueError(f"{where}: mode must be one of {PHASES}, got {mode!r}")
+    if loss not in LOSSES:
+        raise ValueError(f"{where}: loss must be one of {LOSSES}, got {loss!r}")
+    use_pose = loss in ("pose", "weak+pose")
+    use_match = mode == "full" and config.detector_loss == "match"
+    if use_match and not use_pose:
+        raise ValueError(f"{where}: detector_loss='match' needs a pose loss "
+                         "('pose' or 'weak+pose'): it is supervised by the poses")
+    return loss in ("weak", "weak+pose"), use_pose, use_match
+
+
+def _pose_valid(batch: dict[str, jax.Array], counts: jax.Array, b: int,
+                config: FeatNetConfig) -> jax.Array:
+    """(B, K) bool: the anchor/positive cluster pairs the pose terms use: the triplet has an
+    exact pose and the positive's ball holds at least ``config.pose_min_points`` points."""
+    has_pose = jnp.asarray(batch["has_pose"], bool)
+    return (counts[b:2 * b] >= config.pose_min_points) & has_pose[:, None]
+
+
+def weak_term(fa, fp, fn, attention, positive_mask, config: FeatNetConfig):
+    """The paper's alignment triplet loss (Eq. 4) of the anchors' clusters: ``(loss, metrics)``
+    with ``weak_loss`` and the loss's statistics (``d_pos``, ``d_neg``, ``satisfied``).
+
+    fa, fp, fn: (B, K, d) descriptors of anchors, positives, negatives; attention: (B, K) or
+    None (uniform); positive_mask: (B, K) bool, positive clusters that may be matched."""
+    lw, aux = alignment_triplet_loss(fa, fp, fn, attention, config.margin,
+                                     positive_mask=positive_mask)
+    return lw, dict(weak_loss=lw, **aux)
+
+
+def pose_term(fa, fp, centres, valid, attention, config: FeatNetConfig):
+    """The pose-supervised contrastive loss on corresponding clusters (cluster k of anchor and
+    positive sit at the same place): ``(loss, metrics pose_*)``, unweighted.
+
+    fa, fp: (B, K, d); centres: (B, K, 3) anchor cluster centres, metres; valid: (B, K) bool;
+    attention: (B, K) anchor attention or None. With ``pose_weighting="attention"`` the
+    clusters are weighted by ``1 - exp(-attention)`` (no gradient into the detector)."""
+    weights = None
+    if config.pose_weighting == "attention" and attention is not None:
+        weights = jax.lax.stop_gradient(-jnp.expm1(-attention))
+    lp, aux = pose_contrastive_loss(fa, fp, centres, valid, config.pose_pos_margin,
+                                    config.pose_neg_margin, config.pose_neg_radius,
+                                    weights=weights)
+    return lp, dict(pose_loss=lp, **{f"pose_{n}": v for n, v in aux.items()})
+
+
+def match_term(att_a, att_p, fa, fp, centres, valid, config: FeatNetConfig):
+    """The detector's matchability loss, the mean of both directions of each anchor/positive
+    pair (the positive's cluster j sits at the anchor's centre j): ``(loss, metrics match_*)``,
+    unweighted. att_a, att_p: (B, K) attention; fa, fp: (B, K, d); centres: (B, K, 3), metres;
+    valid: (B, K) bool."""
+    lm_a, aux_a = matchability_loss(att_a, fa, fp, centres, valid, config.match_radius)
+    lm_p, aux_p = matchability_loss(att_p, fp, fa, centres, valid, config.match_radius)
+    lm = 0.5 * (lm_a + lm_p)
+    return lm, dict(match_loss=lm, match_correct=0.5 * (aux_a["correct"] + aux_p["correct"]),
+                    match_prob=0.5 * (aux_a["prob"] + aux_p["prob"]))
+
+
+def attention_statistics(att) -> dict[str, jax.Array]:
+    """Mean, standard deviation and maximum of the detector's attention (all clusters)."""
+    return dict(attention_mean=jnp.mean(att), attention_std=jnp.std(att),
+                attention_max=jnp.max(att))
+
+
+def combined_loss(att, desc, centres, valid, positive_mask, config: FeatNetConfig,
+                  terms: tuple[bool, bool, bool]) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The step's loss: the weak term, plus ``pose_weight`` times the pose term, plus
+    ``match_weight`` times the matchability term, as ``terms`` (``_loss_terms``) says.
+
+    Args:
+      att: (3B, K) attention of anchors, positives, negatives, or None (pretraining).
+      desc: (3B, K, d) descriptors, in the same order.
+      centres: (B, K, 3) anchor cluster centres, metres.
+      valid: (B, K) bool pairs for the pose terms (None without a pose loss).
+      positive_mask: (B, K) bool, positive clusters the weak loss may match.
+    Returns:
+      ``(total, metrics)``: a float32 scalar and the terms' scalars.
+    """
+    use_weak, use_pose, use_match = terms
+    b = desc.shape[0] // 3
+    fa, fp, fn = desc[:b], desc[b:2 * b], desc[2 * b:]
+    total = jnp.float32(0.0)
+    metrics = {}
+    if use_weak:
+        attention = att[:b] if att is not None else None
+        if use_match:   # the detector learns from the matchability term only
+            attention = jax.lax.stop_gradient(attention)
+        lw, m = weak_term(fa, fp, fn, attention, positive_mask, config)
+        total = total + lw
+        metrics.update(m)
+    if use_pose:
+        lp, m = pose_term(fa, fp, centres, valid, att[:b] if att is not None else None, config)
+        total = total + config.pose_weight * lp
+        metrics.update(m)
+    if use_match:
+        lm, m = match_term(att[:b], att[b:2 * b], fa, fp, centres, valid, config)
+        total = total + config.match_weight * lm
+        metrics.update(m)
+    if att is not None:
+        metrics.update(attention_statistics(att))
+    return total, metrics
+
+
+def _kept_batch_stats(old: dict, new: dict, trainable: str) -> dict:
+    """The step's BatchNorm statistics: ``new`` where a network ran and is trained, ``old`` for
+    the submodules that did not run (pretraining: the detector) or are frozen."""
+    merged = {**old, **new}
+    if trainable != "all":
+        merged = {name: (v if name == trainable else old[name]) for name, v in merged.items()}
+    return merged
+
+
 def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *,
                config: FeatNetConfig, mode: str = "full", loss: str = "weak",
                trainable: str = "all", tiers: TierSizes | None = None):
@@ -167,24 +273,12 @@ def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *
       match_loss / match_correct / match_prob with detector_loss "match", and ``packed`` (1 when
       the tiers held the batch, 0 when it ran dense) with ``tiers``).
     """
-    if mode not in MODES:
-        raise ValueError(f"train_step: mode must be one of {MODES}, got {mode!r}")
-    if loss not in LOSSES:
-        raise ValueError(f"train_step: loss must be one of {LOSSES}, got {loss!r}")
-    use_weak = loss in ("weak", "weak+pose")
-    use_pose = loss in ("pose", "weak+pose")
-    use_match = mode == "full" and config.detector_loss == "match"
-    if use_match and not use_pose:
-        raise ValueError("train_step: detector_loss='match' needs a pose loss "
-                         "('pose' or 'weak+pose'): it is supervised by the poses")
+    terms = _loss_terms("train_step", config, mode, loss)
+    _, use_pose, _ = terms
     b = jnp.shape(batch["anchor"])[0]
     clusters = batch_clusters(batch, key, config, use_pose)
     grouped, counts, centres = clusters["grouped"], clusters["counts"], clusters["centres"]
-    valid = None
-    if use_pose:
-        has_pose = jnp.asarray(batch["has_pose"], bool)
-        pos_ok = counts[b:2 * b] >= config.pose_min_points
-        valid = pos_ok & has_pose[:, None]
+    valid = _pose_valid(batch, counts, b, config) if use_pose else None
     pos_match_mask = counts[b:2 * b] > 0   # empty balls (possible at mapped centres) unmatched
     use_detector = mode == "full"
 
@@ -199,49 +293,17 @@ def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *
         if packed_layout:
             return state.apply_fn(
                 variables, packed, use_detector,
-                method=lambda m, t, u: _forward_tiers(m, t, order, grouped, counts, u,
-                                                      config.orientation),
+                method=lambda m, t, u: _forward_tiers(m, t, order, grouped, counts, u),
                 mutable=["batch_stats"])
         return state.apply_fn(
             variables, grouped, use_detector,
-            method=lambda m, g, u: _forward(m, g, counts, u, config.orientation),
+            method=lambda m, g, u: _forward(m, g, counts, u),
             mutable=["batch_stats"])
 
     def loss_fn(params, packed_layout):
         (att, _, desc), upd = networks(params, packed_layout)
-        fa, fp, fn = desc[:b], desc[b:2 * b], desc[2 * b:]
-        total = jnp.float32(0.0)
-        metrics = {}
-        attention = att[:b] if att is not None else None
-        if use_match:   # the detector learns from the matchability term only
-            attention = jax.lax.stop_gradient(attention)
-        if use_weak:
-            lw, aux = alignment_triplet_loss(fa, fp, fn, attention, config.margin,
-                                             positive_mask=pos_match_mask)
-            total = total + lw
-            metrics.update(weak_loss=lw, **aux)
-        if use_pose:
-            pose_w = None
-            if config.pose_weighting == "attention" and att is not None:
-                pose_w = jax.lax.stop_gradient(-jnp.expm1(-att[:b]))
-            lp, aux = pose_contrastive_loss(fa, fp, centres[:b], valid, config.pose_pos_margin,
-                                            config.pose_neg_margin, config.pose_neg_radius,
-                                            weights=pose_w)
-            total = total + config.pose_weight * lp
-            metrics.update(pose_loss=lp, **{f"pose_{n}": v for n, v in aux.items()})
-        if use_match:
-            # both directions; the positive's cluster j sits at the anchor's centre j
-            lm_a, aux_a = matchability_loss(att[:b], fa, fp, centres[:b], valid,
-                                            config.match_radius)
-            lm_p, aux_p = matchability_loss(att[b:2 * b], fp, fa, centres[:b], valid,
-                                            config.match_radius)
-            lm = 0.5 * (lm_a + lm_p)
-            total = total + config.match_weight * lm
-            metrics.update(match_loss=lm, match_correct=0.5 * (aux_a["correct"] + aux_p["correct"]),
-                           match_prob=0.5 * (aux_a["prob"] + aux_p["prob"]))
-        if att is not None:
-            metrics.update(attention_mean=jnp.mean(att), attention_std=jnp.std(att),
-                           attention_max=jnp.max(att))
+        total, metrics = combined_loss(att, desc, centres[:b], valid, pos_match_mask, config,
+                                       terms)
         return total, (metrics, upd["batch_stats"])
 
     def value_and_grad(packed_layout: bool):
@@ -252,11 +314,7 @@ def train_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *
     else:   # the whole forward + backward in one branch: no residuals cross the cond
         (total, (metrics, new_bs)), grads = jax.lax.cond(
             fits, lambda: value_and_grad(True), lambda: value_and_grad(False))
-    # keep the batch_stats of submodules that did not run (pretrain: the detector) or are frozen
-    new_bs = {**state.batch_stats, **new_bs}
-    if trainable != "all":
-        new_bs = {name: (v if name == trainable else state.batch_stats[name])
-                  for name, v in new_bs.items()}
+    new_bs = _kept_batch_stats(state.batch_stats, new_bs, trainable)
     metrics["loss"] = total
     if fits is not None:
         metrics["packed"] = fits.astype(jnp.float32)
@@ -270,14 +328,11 @@ def make_train_step(config: FeatNetConfig, mode: str = "full", loss: str = "weak
     """The jitted step ``(state, batch, key) -> (state, metrics)``; the state is donated.
 
     ``trainable`` ("all", "detector" or "descriptor") keeps the other network's BatchNorm
-    statistics; pair it with ``train_loop.make_optimizer``'s ``trainable``, which zeroes that
+    statistics; pair it with ``optim.make_optimizer``'s ``trainable``, which zeroes that
     network's parameter updates. ``tiers``: static tier sizes for the clusters packed by
     occupancy (:func:`train_step`; ``packing.plan_tiers``), None for the dense layout only.
     """
-    if mode not in MODES:
-        raise ValueError(f"make_train_step: mode must be one of {MODES}, got {mode!r}")
-    if loss not in LOSSES:
-        raise ValueError(f"make_train_step: loss must be one of {LOSSES}, got {loss!r}")
+    _loss_terms("make_train_step", config, mode, loss)
     if trainable not in TRAINABLE:
         raise ValueError(f"make_train_step: trainable must be one of {TRAINABLE}, "
                          f"got {trainable!r}")

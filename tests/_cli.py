@@ -10,6 +10,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO.parent / "shared" / "data" / "3dfeatnet_example"
 CACHE: dict[str, str] = {}
+#: the command-line entry points: ``python -m experiments.<name>``
+ENTRY_POINTS = sorted(p.stem for p in (REPO / "experiments").glob("*.py")
+                      if not p.stem.startswith("_"))
 
 
 def xla_flags(devices: int) -> str:
@@ -26,6 +29,17 @@ def run_cli(module: str, *args: str, env: dict | None = None) -> subprocess.Comp
     e.update(env or {})
     return subprocess.run([sys.executable, "-m", f"experiments.{module}", *args], cwd=REPO,
                           capture_output=True, text=True, timeout=900, env=e)
+
+
+def start_cli(module: str, *args: str, stderr, env: dict | None = None) -> subprocess.Popen:
+    """Start ``python -m experiments.<module> args...`` in its own session (process group, as
+    a terminal's foreground job: ``os.killpg`` reaches it and its workers), stdout discarded,
+    stderr to the open file ``stderr``."""
+    e = dict(os.environ, JAX_PLATFORMS="cpu", **CACHE)
+    e.update(env or {})
+    return subprocess.Popen([sys.executable, "-m", f"experiments.{module}", *args], cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=stderr, env=e,
+                            start_new_session=True)
 
 
 def random_variables():

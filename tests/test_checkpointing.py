@@ -8,7 +8,8 @@ import pytest
 from flax import linen as nn
 from flax.training import train_state
 
-from featnet_jax.checkpointing import PhaseCheckpointer, phase_dir, restore_variables
+from featnet_jax.checkpointing import (NO_VALIDATION, PhaseCheckpointer, phase_dir,
+                                        restore_selected, restore_variables)
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.errors import CheckpointError
 
@@ -80,8 +81,43 @@ def test_full_phase_preferred_over_pretrain(tmp_path):
         c = PhaseCheckpointer(phase_dir(tmp_path, phase), async_save=False)
         c.save(3, _state(seed), jax.random.key(0), {"phase": phase, "model_config": cfg.to_dict()})
         c.close()
-    variables, _ = restore_variables(tmp_path)
+    with pytest.warns(UserWarning, match="no checkpoint has a validation FPR@95"):
+        variables, _ = restore_variables(tmp_path)
     np.testing.assert_array_equal(_leaves(variables["params"])[0], _leaves(_state(1).params)[0])
+
+
+def test_best_without_validation_falls_back_to_latest(tmp_path):
+    """A run without a validation set (real Oxford data without val_dir) records no FPR@95:
+    which="best" restores the latest checkpoint and warns; a validated run does not warn."""
+    import warnings
+
+    cfg = FeatNetConfig(nsample=8)
+    c = PhaseCheckpointer(phase_dir(tmp_path, "full"), async_save=False)
+    for step in (2, 4):
+        c.save(step, _state(step), jax.random.key(0), {"phase": "full",
+                                                       "model_config": cfg.to_dict()})
+    c.close()
+    with pytest.warns(UserWarning, match="no checkpoint has a validation FPR@95.*latest, step 4"):
+        variables, _, sel = restore_selected(tmp_path)
+    assert sel.step == 4 and sel.selected_by == NO_VALIDATION and sel.fpr95 is None
+    np.testing.assert_array_equal(_leaves(variables["params"])[0], _leaves(_state(4).params)[0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _, _, sel = restore_selected(tmp_path, which="latest")
+        assert (sel.step, sel.selected_by) == (4, "latest")
+        _, _, sel = restore_selected(tmp_path / "checkpoints" / "full" / "2")
+        assert (sel.step, sel.selected_by) == (2, "step")
+    c = PhaseCheckpointer(phase_dir(tmp_path, "full"), async_save=False)
+    c.save(6, _state(6), jax.random.key(0), {"phase": "full", "model_config": cfg.to_dict()},
+           fpr95=0.4)
+    c.save(8, _state(8), jax.random.key(0), {"phase": "full", "model_config": cfg.to_dict()})
+    c.close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _, _, sel = restore_selected(tmp_path)
+    assert (sel.step, sel.selected_by, sel.fpr95) == (6, "fpr95", 0.4)
+    with pytest.raises(CheckpointError, match="which='first'"):
+        restore_selected(tmp_path, which="first")
 
 
 def test_missing(tmp_path):
@@ -123,7 +159,9 @@ def test_export_weights_cli_writes_loadable_weights(tmp_path):
     variables, config = pretrained.load_variables(out, check=False)
     assert config == cfg
     np.testing.assert_array_equal(_leaves(variables["params"])[0], _leaves(state.params)[0])
-    assert pretrained.read_metadata(out)["note"] == "test"
+    meta = pretrained.read_metadata(out)
+    assert meta["note"] == "test" and (meta["step"], meta["phase"]) == (7, "full")
+    assert meta["selected_by"] == NO_VALIDATION and "no checkpoint has a validation" in r.stderr
     r = subprocess.run([sys.executable, "-m", "experiments.export_weights",
                         f"--workdir={tmp_path / 'missing'}", f"--out={out}"],
                        cwd=repo, capture_output=True, text=True, timeout=300)

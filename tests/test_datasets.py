@@ -52,12 +52,19 @@ def test_triplet_rule(oxford):
     anchors = ds.valid_anchors()
     assert len(anchors) == ds.num_train
     seen_neg = {int(a): set() for a in anchors}
+    self_pos = 0
     for _ in range(400):
         a = int(rng.choice(anchors))
-        a2, p, n = ds.sample_triplet(a, rng)
-        assert a2 == a and p in ds.positives(a)
+        a2, p, n = ds.sample_triplet(a, rng)      # the original's rule: the anchor may be its
+        assert a2 == a and (p in ds.positives(a) or p == a)     # own positive
+        self_pos += p == a
         assert n != a and n not in ds.non_negatives(a) and n not in ds.positives(a)
         seen_neg[a].add(n)
+        _, p, _ = ds.sample_triplet(a, rng, anchor_as_positive=False)
+        assert p in ds.positives(a) and p != a
+    # the anchor is drawn as often as any one of its positives: 1 / (|P| + 1) of the draws
+    expected = sum(1 / (len(ds.positives(a)) + 1) for a in anchors) / len(anchors) * 400
+    assert 0.5 * expected < self_pos < 1.5 * expected
     # uniform over the complement: every allowed negative gets drawn
     for a, s in seen_neg.items():
         if len(s) > 0:
@@ -187,8 +194,22 @@ def test_bad_groundtruths(tmp_path):
 def test_bad_clusters(tmp_path):
     write_clusters_layout(tmp_path, num_pairs=2)
     (tmp_path / "clusters" / "filenames.txt").write_text("h\n0_0.bin 0_1.bin 1\n1_0.bin 1_1.bin\n")
-    with pytest.raises(DatasetError, match=r"filenames\.txt:3: expected 'file_0\.bin"):
+    with pytest.raises(DatasetError, match=r"filenames\.txt:3: the last token .* must be its "
+                                           r"label, 0 or 1, got '1_0\.bin 1_1\.bin'"):
         OxfordDataset(tmp_path).cluster_pairs()
+
+
+@pytest.mark.parametrize("lines", [["1", "0", "1"],                        # the original's
+                                   ["x 1", "a b c 0", "", "2_0.bin 2_1.bin 1"],
+                                   ["9_0.bin 9_1.bin 1", "0_0.bin 0_1.bin 0", "p q 1"]])
+def test_cluster_index_as_the_original(tmp_path, lines):
+    """Only the last token of a line is read (the label); pair i's files are ``{i}_0.bin`` and
+    ``{i}_1.bin`` from the line number, whatever the other tokens say (blank lines skipped)."""
+    write_clusters_layout(tmp_path, num_pairs=3)
+    (tmp_path / "clusters" / "filenames.txt").write_text("header line\n" + "\n".join(lines))
+    pairs = OxfordDataset(tmp_path).cluster_pairs()
+    assert pairs == [("0_0.bin", "0_1.bin", 1), ("1_0.bin", "1_1.bin", 0),
+                     ("2_0.bin", "2_1.bin", 1)]
 
 
 def test_generic(tmp_path):
@@ -207,3 +228,46 @@ def test_generic(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(DatasetError, match="empty: no point cloud files"):
         GenericDataset(tmp_path / "empty")
+
+
+def test_validation_source_is_never_a_test_set(tmp_path):
+    """Which clusters validate a run (datasets/validation_source.py): the simulator's clusters/
+    without the reported first pairs; none for real data unless val_dir names a folder."""
+    from featnet_jax.datasets.validation_source import validation_source
+
+    data, val = tmp_path / "data", tmp_path / "val"
+    write_clusters_layout(data, num_pairs=6)
+    write_clusters_layout(val, num_pairs=4)
+    src = validation_source("synthetic", data, val_skip_pairs=2)
+    assert [p[0] for p in src.pairs.cluster_pairs()] == [f"{i}_0.bin" for i in range(2, 6)]
+    assert src.pairs.load_cluster("2_1.bin").shape[1] == 6
+    assert "after its first 2" in src.description
+    real = validation_source("oxford", data)
+    assert real.pairs is None
+    assert "Table 1 test set" in real.description and "val_dir" in real.description
+    for name in ("oxford", "synthetic"):
+        v = validation_source(name, data, val_dir=str(val), val_skip_pairs=2)
+        assert len(v.pairs.cluster_pairs()) == 4 and v.pairs.root == val
+    assert validation_source("oxford", data, val_source="data").pairs is not None
+    assert validation_source("synthetic", data, val_source="none").pairs is None
+    full = validation_source("synthetic", data, val_skip_pairs=6)
+    assert full.pairs is None and "no pairs after the first 6" in full.description
+    assert validation_source("synthetic", tmp_path / "nothing").pairs is None
+    with pytest.raises(DatasetError, match=r"nothing/clusters/filenames\.txt: missing file"):
+        validation_source("oxford", data, val_dir=str(tmp_path / "nothing"))
+    with pytest.raises(DatasetError, match="val_source 'test'"):
+        validation_source("oxford", data, val_source="test")
+
+
+def test_training_configs_validation_fields():
+    """The shipped configs: real data has no validation by default, the simulator's layout
+    leaves its first 2,000 pairs (the reported FPR@95) out of the validation pairs."""
+    import configs
+    from featnet_jax.datasets.validation_source import config_validation_source
+
+    ox = configs.get_config("oxford")
+    assert (ox.val_dir, ox.val_source, ox.augment_order, ox.anchor_as_positive) == \
+        ("", "auto", "original", True)
+    ox.data_dir = "/nonexistent"
+    assert config_validation_source(ox).pairs is None
+    assert configs.get_config("synthetic").val_skip_pairs == 2000

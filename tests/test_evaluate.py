@@ -15,6 +15,7 @@ import pytest
 from featnet_jax.geometry import make_transform, matrix_to_quat, rotation_z
 
 from _cli import CACHE, EXAMPLE, REPO, run_cli
+from _street import street_pair
 KEYS = {"num_pairs", "success_rate", "rte_mean", "rte_std", "rre_mean", "rre_std", "rte_mean_all",
         "rre_mean_all", "avg_iterations", "time_per_cloud_s", "precision_1m"}
 
@@ -22,15 +23,13 @@ KEYS = {"num_pairs", "success_rate", "rte_mean", "rte_std", "rre_mean", "rre_std
 def layout(tmp_path_factory) -> Path:
     """A tiny test_models/ + clusters/ layout: 2 pairs of 2,048-point street clouds (ground truth
     maps idx2 into idx1) and 8 cluster pairs (half matching)."""
-    from featnet_jax.evaluation.protocol import _fallback_demo_pair
-
     root = tmp_path_factory.mktemp("tiny")
     tm = root / "test_models"
     tm.mkdir()
     rows = ["idx1\tidx2\tt_1\tt_2\tt_3\tq_1\tq_2\tq_3\tq_4"]
     rng = np.random.default_rng(0)
     for p in range(2):
-        c1, c2, T = _fallback_demo_pair(10 + p)
+        c1, c2, T = street_pair(10 + p)
         for i, c in ((2 * p, c1), (2 * p + 1, c2)):
             c = c[np.linalg.norm(c, axis=1) < 12.0][:2048]     # dense enough for ISS
             np.c_[c, np.zeros_like(c)].astype(np.float32).tofile(tm / f"{i}.bin")
@@ -41,7 +40,7 @@ def layout(tmp_path_factory) -> Path:
     cl = root / "clusters"
     cl.mkdir()
     names = ["header"]
-    base, _, _ = _fallback_demo_pair(20)
+    base, _, _ = street_pair(20)
     for i in range(8):
         centre = base[rng.integers(len(base))]
         a = base[np.linalg.norm(base - centre, axis=1) < 4.0] - centre

@@ -6,17 +6,16 @@ import numpy as np
 import pytest
 
 from _cli import EXAMPLE, run_cli, xla_flags
+from _street import street_pair
 
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory):
     """Three 2,048-point clouds in three formats (.bin 6 columns, .npy, .ply)."""
     import open3d as o3d
 
-    from featnet_jax.evaluation.protocol import _fallback_demo_pair
-
     d = tmp_path_factory.mktemp("scans")
-    c1, c2, _ = _fallback_demo_pair(5)
-    c3, _, _ = _fallback_demo_pair(6)
+    c1, c2, _ = street_pair(5)
+    c3, _, _ = street_pair(6)
     c1, c2, c3 = (c[np.linalg.norm(c, axis=1) < 12.0][:2048] for c in (c1, c2, c3))
     np.c_[c1, np.zeros_like(c1)].astype(np.float32).tofile(d / "a.bin")
     np.save(d / "b.npy", c2)
@@ -29,7 +28,7 @@ def test_extract_folder_two_devices(checkpoint, folder, tmp_path):
     d, clouds = folder
     out = tmp_path / "feat"
     r = run_cli("extract", f"--data_dir={d}", f"--output_dir={out}", f"--checkpoint={checkpoint}",
-                "--max_keypoints=64", "--progress=false",
+                "--max_keypoints=64", "--progress=false", "--voxel_size=0",
                 env={"XLA_FLAGS": xla_flags(2)})
     assert r.returncode == 0, r.stderr
     assert "2 device(s)" in r.stdout
@@ -63,7 +62,7 @@ def test_visualize(checkpoint, folder, tmp_path):
     d, clouds = folder
     png, att = tmp_path / "att.png", tmp_path / "att.npy"
     r = run_cli("visualize", f"--cloud={d / 'a.bin'}", f"--out={png}", f"--save_attention={att}",
-                f"--checkpoint={checkpoint}", "--max_keypoints=64")
+                f"--checkpoint={checkpoint}", "--max_keypoints=64", "--voxel_size=0")
     assert r.returncode == 0, r.stderr
     assert png.read_bytes()[:4] == b"\x89PNG"
     a = np.load(att)

@@ -135,3 +135,25 @@ def test_first_true_matches_numpy(shape, k, density):
         ref[i, :len(hits)] = hits
     np.testing.assert_array_equal(np.asarray(pos).reshape(-1, k), ref)
     np.testing.assert_array_equal(tot, m.sum(-1))
+
+
+def _street(seed, n=2000, extent=10.0):
+    """A flat cloud (z spread a fifth of x, y): many rows of the pruned query hold points."""
+    p = np.random.default_rng(seed).uniform(-extent, extent, (n, 3)).astype(np.float32)
+    p[:, 2] *= 0.2
+    return p
+
+
+@pytest.mark.parametrize("n_centres, nsample, key, capacity", [
+    (None, 32, None, 1280),
+    (300, 16, 3, 1280),            # other centres, random subsets
+    (None, 32, None, 64),          # blocks overflow the capacity: dense fallback
+])
+def test_ball_query_pruned_equals_ball_query(n_centres, nsample, key, capacity):
+    p = _street(8)
+    c = p if n_centres is None else p[:n_centres] + 0.3
+    k = None if key is None else jax.random.PRNGKey(key)
+    ref = ball_query(p, c, 2.0, nsample, key=k)
+    got = ball_query(p, c, 2.0, nsample, k, prune=True, capacity=capacity)
+    np.testing.assert_array_equal(got[0], ref[0])
+    np.testing.assert_array_equal(got[1], ref[1])

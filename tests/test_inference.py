@@ -1,4 +1,4 @@
-"""nms and detect_and_describe: NumPy/cKDTree references and exact properties, random weights."""
+"""detect_and_describe: NumPy/cKDTree references and exact properties, random weights."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,27 +8,12 @@ from scipy.spatial import cKDTree
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.errors import PointCloudError
 from featnet_jax.grouping import ball_query, group_points
-from featnet_jax.inference import (_detect_and_describe, ball_query_pruned, bucket_size, detect,
-                                   detect_and_describe, nms)
+from featnet_jax.inference import _detect_and_describe, bucket_size, detect, detect_and_describe
 from featnet_jax.model import FeatNet
+from test_suppression import nms_reference
 
 # beta = 0.5 (paper 0.01) so that the attention threshold really removes points here
 CFG = FeatNetConfig(nsample=32, max_keypoints=96, chunk_size=512, beta=0.5)
-
-
-def nms_reference(points, scores, radius, k):
-    """Kept iff no stronger point (ties: lower index) among the k nearest within radius."""
-    n = len(points)
-    tree = cKDTree(points.astype(np.float64))
-    dist, nb = tree.query(points.astype(np.float64), k=min(k, n), distance_upper_bound=radius)
-    dist, nb = dist.reshape(n, -1), nb.reshape(n, -1)
-    keep = np.ones(n, bool)
-    for i in range(n):
-        for j in nb[i][np.isfinite(dist[i])]:
-            if j != i and (scores[j] > scores[i] or (scores[j] == scores[i] and j < i)):
-                keep[i] = False
-                break
-    return keep
 
 
 def _cloud(seed, n=2000, extent=10.0):
@@ -36,37 +21,6 @@ def _cloud(seed, n=2000, extent=10.0):
     p = rng.uniform(-extent, extent, (n, 3)).astype(np.float32)
     p[:, 2] *= 0.2
     return p
-
-
-@pytest.mark.parametrize("n, extent, k, ties, tiling", [
-    (2000, 10.0, 50, False, {}),
-    (3000, 4.0, 8, False, {}),                    # dense: the k-nearest limit matters
-    (1500, 4.0, 50, True, {}),                    # tied scores: broken by index
-    (2500, 6.0, 20, False, dict(block_size=8, window=16, chunk_size=64)),  # many pieces
-    (7, 1.0, 50, False, {}),                      # fewer points than a block
-])
-def test_nms_matches_kdtree_reference(n, extent, k, ties, tiling):
-    rng = np.random.default_rng(n)
-    p = rng.uniform(-extent, extent, (n, 3)).astype(np.float32)
-    s = rng.random(n).astype(np.float32)
-    if ties:
-        s = np.round(s * 4) / 4
-    keep = np.asarray(nms(p, s, 0.5, k, **tiling))
-    ref = nms_reference(p, s, 0.5, k)
-    assert 0 < ref.sum() < n or n < 10
-    np.testing.assert_array_equal(keep, ref)
-
-
-def test_nms_simple_cases():
-    p = np.array([[0, 0, 0], [0.3, 0, 0], [0.7, 0, 0], [5, 5, 5]], np.float32)
-    s = np.array([0.5, 0.9, 0.6, 0.1], np.float32)
-    # 1 suppresses 0 (0.3 m) and 2 (0.4 m); 3 is isolated
-    np.testing.assert_array_equal(nms(p, s, 0.5, 50), [False, True, False, True])
-    # with r = 0.35 m, point 2 (0.4 m from 1) survives
-    np.testing.assert_array_equal(nms(p, s, 0.35, 50), [False, True, True, True])
-    # equal scores: the lower index wins
-    np.testing.assert_array_equal(nms(p, np.ones(4, np.float32), 0.5, 50),
-                                  [True, False, False, True])
 
 
 @pytest.fixture(scope="module")
@@ -220,18 +174,3 @@ def test_bad_input_errors(variables):
     bad[[3, 9]] = np.nan
     with pytest.raises(PointCloudError, match="2 of 200 points are NaN or Inf"):
         detect_and_describe(variables, bad, config=CFG)
-
-
-@pytest.mark.parametrize("n_centres, nsample, key, capacity", [
-    (None, 32, None, 1280),
-    (300, 16, 3, 1280),            # other centres, random subsets
-    (None, 32, None, 64),          # blocks overflow the capacity: dense fallback
-])
-def test_ball_query_pruned_equals_ball_query(n_centres, nsample, key, capacity):
-    p = _cloud(8)
-    c = p if n_centres is None else p[:n_centres] + 0.3
-    k = None if key is None else jax.random.PRNGKey(key)
-    ref = ball_query(p, c, CFG.radius, nsample, key=k)
-    got = ball_query_pruned(p, c, CFG.radius, nsample, k, capacity=capacity)
-    np.testing.assert_array_equal(got[0], ref[0])
-    np.testing.assert_array_equal(got[1], ref[1])

@@ -1,5 +1,6 @@
 """Point cloud I/O: every format round-trips; every bad input gives a message naming file + problem."""
 import re
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,10 +12,21 @@ from featnet_jax.io import PointCloudWarning, clean_points, read_point_cloud, wr
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "3dfeatnet_example"
 
 
+def scan_like(rng, n: int) -> np.ndarray:
+    """``(n, 3)`` float32 points spread like a street scan: 40 m wide, 5 m tall."""
+    return rng.uniform([-20, -20, -2], [20, 20, 3], (n, 3)).astype(np.float32)
+
+
+def unit_normals(rng, n: int) -> np.ndarray:
+    v = rng.normal(size=(n, 3))
+    return (v / np.linalg.norm(v, axis=1, keepdims=True)).astype(np.float32)
+
+
 @pytest.fixture
 def cloud():
+    """50 rows ``x y z nx ny nz`` (float32, unit normals), as the original's 6-column clouds."""
     rng = np.random.default_rng(0)
-    return rng.normal(size=(50, 6)).astype(np.float32)
+    return np.c_[scan_like(rng, 50), unit_normals(rng, 50)]
 
 
 @pytest.mark.parametrize("cols", [3, 4, 6])
@@ -22,7 +34,7 @@ def test_bin_round_trip(tmp_path, cloud, cols):
     p = tmp_path / "a.bin"
     write_bin(p, cloud[:, :cols])
     pc = read_point_cloud(p, cols=cols)
-    assert pc.points.dtype == np.float32 and pc.points.shape == (50, 3)
+    assert pc.points.dtype == np.float64 and pc.points.shape == (50, 3)
     np.testing.assert_array_equal(pc.points, cloud[:, :3])
     if cols == 3:
         assert pc.extra is None
@@ -31,8 +43,8 @@ def test_bin_round_trip(tmp_path, cloud, cols):
     assert pc.path == str(p)
 
 
-def test_bin_default_is_six_columns(tmp_path, cloud):
-    p = tmp_path / "a.bin"
+def test_bin_six_columns_with_unit_normals_inferred(tmp_path, cloud):
+    p = tmp_path / "a.bin"   # 1,200 bytes: 3, 4 and 6 columns fit; the unit normals decide
     cloud.tofile(p)
     pc = read_point_cloud(p)
     np.testing.assert_array_equal(pc.points, cloud[:, :3])
@@ -44,7 +56,8 @@ def test_bin_bad_byte_count_names_fitting_columns(tmp_path):
     np.zeros(4 * 7, np.float32).tofile(p)  # 112 bytes: fits 4 columns (and neither 3 nor 6)
     with pytest.raises(PointCloudError, match=r"odd\.bin.*byte count 112.*not a multiple of "
                                               r"4 x 6.*\[4\].*--cols"):
-        read_point_cloud(p)
+        read_point_cloud(p, cols=6)
+    assert read_point_cloud(p).points.shape == (7, 3)   # the only fitting count, inferred
     p2 = tmp_path / "trunc.bin"
     p2.write_bytes(b"\0" * 13)
     with pytest.raises(PointCloudError, match=r"trunc\.bin.*13.*no column count"):
@@ -64,9 +77,17 @@ def test_missing_empty_unknown(tmp_path):
     (tmp_path / "empty.bin").write_bytes(b"")
     with pytest.raises(PointCloudError, match=r"empty\.bin.*empty"):
         read_point_cloud(tmp_path / "empty.bin")
-    (tmp_path / "c.las").write_bytes(b"123")
-    with pytest.raises(PointCloudError, match=r"c\.las.*unknown point cloud extension '\.las'"):
-        read_point_cloud(tmp_path / "c.las")
+    (tmp_path / "c.e57").write_bytes(b"123")
+    with pytest.raises(PointCloudError, match=r"c\.e57.*unknown point cloud extension '\.e57'; "
+                                              r"supported: \.bin, .*\.vtk, \.las, \.laz"):
+        read_point_cloud(tmp_path / "c.e57")
+    (tmp_path / "noext").write_bytes(b"123")
+    with pytest.raises(PointCloudError, match=r"noext.*unknown point cloud extension '\(none\)'"):
+        read_point_cloud(tmp_path / "noext")
+    (tmp_path / "scans.bin").mkdir()
+    for d in (tmp_path, tmp_path / "scans.bin"):   # with and without an extension
+        with pytest.raises(PointCloudError, match=re.escape(f"{d}: is a directory")):
+            read_point_cloud(d)
     (tmp_path / "blank.csv").write_text("# only a comment\n\n")
     with pytest.raises(PointCloudError, match=r"blank\.csv.*zero points"):
         read_point_cloud(tmp_path / "blank.csv")
@@ -79,7 +100,7 @@ def test_npy(tmp_path, cloud):
     np.save(p, cloud.astype(np.float64))
     pc = read_point_cloud(p)
     np.testing.assert_allclose(pc.points, cloud[:, :3])
-    assert pc.points.dtype == np.float32 and pc.extra.shape == (50, 3)
+    assert pc.points.dtype == np.float64 and pc.extra.shape == (50, 3)
     np.save(tmp_path / "flat.npy", np.zeros(9))
     with pytest.raises(PointCloudError, match=r"flat\.npy.*shape \(9,\)"):
         read_point_cloud(tmp_path / "flat.npy")
@@ -188,3 +209,251 @@ def test_real_oxford_example():
     assert np.isfinite(pc.points).all()
     # Normals are unit vectors in the original's clouds.
     np.testing.assert_allclose(np.linalg.norm(pc.extra, axis=1), 1.0, atol=1e-3)
+
+
+def test_real_oxford_example_with_wrong_cols_names_six():
+    p = SHARED / "oxford_456.bin"
+    if not p.exists():
+        pytest.skip(f"shared example data not found at {p}")
+    for cols in (3, 4):   # 393,216 bytes fit both; the rows are x y z nx ny nz
+        with pytest.raises(PointCloudError, match=re.escape(str(p)) + rf".*cols={cols}.*393216 "
+                           r"bytes look like 6 columns \(pass --cols 6"):
+            read_point_cloud(p, cols=cols)
+
+
+# ------------------------------------------------------------------ float64 coordinates
+
+UTM = np.array([500_000.0, 5_000_000.0, 100.0])   # a UTM-like origin, metres
+
+
+def utm_points(n: int = 40) -> np.ndarray:
+    """(n, 3) float64 points near :data:`UTM` on a 1 mm grid (float32 would lose them)."""
+    rng = np.random.default_rng(1)
+    return UTM + np.round(rng.uniform(-50, 50, (n, 3)), 3)
+
+
+def test_float64_formats_keep_coordinates(tmp_path):
+    o3d = pytest.importorskip("open3d")
+    pts = utm_points()
+    assert np.abs(pts.astype(np.float32) - pts).max() > 0.01      # float32 would lose cm
+    np.save(tmp_path / "a.npy", pts)
+    np.savetxt(tmp_path / "a.csv", pts, fmt="%.3f", delimiter=",", header="x,y,z", comments="")
+    assert o3d.io.write_point_cloud(str(tmp_path / "a.ply"),
+                                    o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
+    rows = "\n".join(" ".join(f"{v:.3f}" for v in p) for p in pts)
+    (tmp_path / "a.pcd").write_text(   # PCD with double fields (Open3D writes float32 ones)
+        "VERSION 0.7\nFIELDS x y z\nSIZE 8 8 8\nTYPE F F F\nCOUNT 1 1 1\n"
+        f"WIDTH {len(pts)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(pts)}\nDATA ascii\n"
+        f"{rows}\n")
+    (tmp_path / "a.vtk").write_bytes(vtk_file(pts, binary=True, kind="double"))
+    for name in ("a.npy", "a.csv", "a.ply", "a.pcd", "a.vtk"):
+        pc = read_point_cloud(tmp_path / name)
+        assert pc.points.dtype == np.float64, name
+        np.testing.assert_allclose(pc.points, pts, rtol=0, atol=1e-6, err_msg=name)
+
+
+def test_float32_bin_converts_exactly(tmp_path, cloud):
+    write_bin(tmp_path / "a.bin", cloud)
+    pc = read_point_cloud(tmp_path / "a.bin")
+    assert pc.points.dtype == np.float64 and pc.extra.dtype == np.float32
+    assert (pc.points == cloud[:, :3].astype(np.float64)).all()
+    assert (pc.points.astype(np.float32) == cloud[:, :3]).all()
+
+
+# ------------------------------------------------------------------ .bin column inference
+
+def layout(cols: int, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` scan-like rows of a ``cols``-column layout: ``x y z``, ``+ reflectance`` in [0, 1]
+    (KITTI), or ``+ unit normals``."""
+    rng = np.random.default_rng(seed)
+    xyz = scan_like(rng, n)
+    if cols == 3:
+        return xyz
+    if cols == 4:
+        return np.c_[xyz, rng.uniform(0, 1, (n, 1)).astype(np.float32)]
+    return np.c_[xyz, unit_normals(rng, n)]
+
+
+@pytest.mark.parametrize("cols", [3, 4, 6])
+def test_bin_columns_inferred(tmp_path, cols):
+    """Point counts 2,000 .. 1,997 make the byte count fit two or three counts (and only the
+    true one for some layouts)."""
+    fitted = set()
+    for n in range(2000, 1996, -1):
+        arr = layout(cols, n)
+        p = tmp_path / f"{n}.bin"
+        arr.tofile(p)
+        fitted.add(sum(p.stat().st_size % (4 * c) == 0 for c in (3, 4, 6)))
+        pc = read_point_cloud(p)
+        assert pc.points.shape == (n, 3), (cols, n)
+        np.testing.assert_array_equal(pc.points, arr[:, :3])
+    assert 3 in fitted                  # 3, 4 and 6 columns all fit at least one of them
+
+
+def test_bin_intensity_0_255_inferred(tmp_path):
+    rng = np.random.default_rng(2)
+    arr = np.c_[scan_like(rng, 1200), rng.integers(0, 256, (1200, 1))].astype(np.float32)
+    arr.tofile(tmp_path / "a.bin")   # 19,200 bytes: 3, 4 and 6 columns fit
+    assert read_point_cloud(tmp_path / "a.bin").extra.shape == (1200, 1)
+
+
+@pytest.mark.parametrize("true_cols,wrong", [(6, 3), (6, 4), (4, 3), (4, 6), (3, 4), (3, 6)])
+def test_bin_wrong_cols_fails_naming_likely(tmp_path, true_cols, wrong):
+    p = tmp_path / "scan.bin"
+    layout(true_cols, 1200).tofile(p)   # 1,200 rows: every count fits the byte count
+    with pytest.raises(PointCloudError, match=rf"scan\.bin: read with cols={wrong}, .*"
+                       rf"look like {true_cols} columns \(pass --cols {true_cols}"):
+        read_point_cloud(p, cols=wrong)
+    assert read_point_cloud(p, cols=true_cols).points.shape == (1200, 3)
+
+
+def test_bin_undecidable_data_keep_given_cols(tmp_path):
+    """x y z r g b (not a layout of the original): no reading is plausible; a given count is
+    taken, none gives an error naming the candidates, the likely count and --cols."""
+    rng = np.random.default_rng(3)
+    arr = np.c_[scan_like(rng, 1000), rng.integers(0, 256, (1000, 3))].astype(np.float32)
+    p = tmp_path / "rgb.bin"
+    arr.tofile(p)
+    np.testing.assert_array_equal(read_point_cloud(p, cols=6).points, arr[:, :3])
+    with pytest.raises(PointCloudError, match=r"rgb\.bin: the byte count 24000 fits \[3, 4, 6\] "
+                       r"float32 columns .*likely 6: pass --cols 6"):
+        read_point_cloud(p)
+
+
+def test_bin_ambiguous_names_candidates(tmp_path):
+    """x y z uniform in the unit cube: read with 4 columns the 4th is a bounded 'reflectance'
+    and both readings are row-coherent, so the data cannot tell 3 from 4."""
+    p = tmp_path / "cube.bin"
+    np.random.default_rng(4).uniform(0, 1, (1200, 3)).astype(np.float32).tofile(p)
+    with pytest.raises(PointCloudError, match=r"cube\.bin: the byte count 14400 fits \[3, 4, 6\] "
+                       r".*3: plausible.*4: plausible.*likely 4: pass --cols 4"):
+        read_point_cloud(p)
+    assert read_point_cloud(p, cols=3).points.shape == (1200, 3)
+
+
+def test_bin_all_nan_reads_for_clean_points(tmp_path):
+    p = tmp_path / "nan.bin"
+    np.full((500, 6), np.nan, np.float32).tofile(p)
+    pc = read_point_cloud(p)
+    with pytest.raises(PointCloudError, match=r"nan\.bin: only 0 valid"):
+        with pytest.warns(PointCloudWarning):
+            clean_points(pc.points, pc.extra, pc.path, min_points=64)
+
+
+# ------------------------------------------------------------------ legacy VTK
+
+def vtk_file(pts: np.ndarray, binary: bool = False, kind: str = "float", field: bool = False,
+             dataset: str = "POLYDATA") -> bytes:
+    """A legacy VTK file of ``pts`` with VERTICES cells and point normals after the points."""
+    n = len(pts)
+    out = [b"# vtk DataFile Version 3.0\n", b"points\n", b"BINARY\n" if binary else b"ASCII\n",
+           f"DATASET {dataset}\n".encode()]
+    dtype = {"float": ">f4", "double": ">f8"}[kind]
+    if dataset == "STRUCTURED_GRID":
+        out.append(f"DIMENSIONS {n} 1 1\n".encode())
+    if field:
+        out.append(b"FIELD FieldData 2\nTIME 1 1 double\n")
+        out.append(np.array([1.5], ">f8").tobytes() + b"\n" if binary else b"1.5\n")
+        out.append(b"CYCLE 1 2 int\n")
+        out.append(np.array([3, 4], ">i4").tobytes() + b"\n" if binary else b"3\n4\n")
+    out.append(f"POINTS {n} {kind}\n".encode())
+    if binary:
+        out.append(pts.astype(dtype).tobytes() + b"\n")
+    else:
+        out.append("\n".join(" ".join(repr(float(v)) for v in row) for row in
+                             pts.astype(dtype).reshape(-1, 9 if n % 3 == 0 else 3)).encode()
+                   + b"\n")
+    out.append(f"VERTICES {n} {2 * n}\n".encode())
+    cells = np.c_[np.ones(n, int), np.arange(n)]
+    out.append(cells.astype(">i4").tobytes() + b"\n" if binary else
+               "\n".join(f"1 {i}" for i in range(n)).encode() + b"\n")
+    out.append(f"POINT_DATA {n}\nNORMALS normals float\n".encode())
+    out.append(np.zeros((n, 3), ">f4").tobytes() if binary else b"0 0 1\n" * n)
+    return b"".join(out)
+
+
+@pytest.mark.parametrize("binary", [False, True])
+@pytest.mark.parametrize("kind,field,dataset", [("float", False, "POLYDATA"),
+                                                ("double", True, "POLYDATA"),
+                                                ("float", True, "UNSTRUCTURED_GRID"),
+                                                ("double", False, "STRUCTURED_GRID")])
+def test_vtk_points(tmp_path, cloud, binary, kind, field, dataset):
+    pts = cloud[:, :3].astype(np.float64)
+    p = tmp_path / "a.vtk"
+    p.write_bytes(vtk_file(pts, binary, kind, field, dataset))
+    pc = read_point_cloud(p)
+    assert pc.points.dtype == np.float64 and pc.extra is None
+    np.testing.assert_array_equal(pc.points, pts.astype({"float": np.float32,
+                                                         "double": np.float64}[kind]))
+
+
+def test_vtk_bad(tmp_path, cloud):
+    pts = cloud[:, :3]
+    cases = {
+        "text.vtk": (b"hello\n", "not a legacy VTK file"),
+        "grid.vtk": (b"# vtk DataFile Version 3.0\nt\nASCII\nDATASET STRUCTURED_POINTS\n"
+                     b"DIMENSIONS 2 2 2\n", "DATASET STRUCTURED_POINTS stores no point list"),
+        "mode.vtk": (b"# vtk DataFile Version 3.0\nt\nXML\nDATASET POLYDATA\n",
+                     "expected ASCII or BINARY"),
+        "int.vtk": (b"# vtk DataFile Version 3.0\nt\nASCII\nDATASET POLYDATA\nPOINTS 1 int\n"
+                    b"1 2 3\n", "POINTS of type 'int': only float and double"),
+        "short.vtk": (vtk_file(pts, binary=True)[:300], "POINTS: 600 bytes expected"),
+        "few.vtk": (b"# vtk DataFile Version 3.0\nt\nASCII\nDATASET POLYDATA\nPOINTS 2 float\n"
+                    b"1 2 3 4\n", "POINTS: 6 values expected, the file holds 4"),
+        "word.vtk": (b"# vtk DataFile Version 3.0\nt\nASCII\nDATASET POLYDATA\nPOINTS 1 float\n"
+                     b"1 2 x\n", "POINTS: not numbers"),
+        "nopts.vtk": (b"# vtk DataFile Version 3.0\nt\nASCII\nDATASET POLYDATA\n",
+                      "the file ends before the POINTS section"),
+        "zero.vtk": (b"# vtk DataFile Version 3.0\nt\nASCII\nDATASET POLYDATA\nPOINTS 0 float\n",
+                     "zero points"),
+    }
+    for name, (data, problem) in cases.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(PointCloudError, match=re.escape(name) + ".*" + re.escape(problem)):
+            read_point_cloud(tmp_path / name)
+
+
+# ------------------------------------------------------------------ LAS / LAZ (optional extra)
+
+def write_las(path: Path, pts: np.ndarray, intensity: np.ndarray) -> None:
+    laspy = pytest.importorskip("laspy")
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.offsets, header.scales = UTM, np.full(3, 0.001)   # millimetre integers
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = pts.T
+    las.intensity = intensity
+    las.write(str(path))
+
+
+@pytest.mark.parametrize("ext", [".las", ".laz"])
+def test_las_scaled_float64(tmp_path, ext):
+    laspy = pytest.importorskip("laspy")
+    if ext == ".laz" and not laspy.LazBackend.detect_available():
+        pytest.skip("no LAZ backend (lazrs / laszip) installed")
+    pts = utm_points()
+    intensity = np.arange(len(pts), dtype=np.uint16) * 1000
+    write_las(tmp_path / f"a{ext}", pts, intensity)
+    pc = read_point_cloud(tmp_path / f"a{ext}")
+    assert pc.points.dtype == np.float64
+    np.testing.assert_allclose(pc.points, pts, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(pc.extra[:, 0], intensity)
+
+
+def test_las_errors(tmp_path, monkeypatch):
+    laspy = pytest.importorskip("laspy")
+    (tmp_path / "bad.las").write_bytes(b"not a las file at all")
+    with pytest.raises(PointCloudError, match=r"bad\.las: not a readable LAS/LAZ file"):
+        read_point_cloud(tmp_path / "bad.las")
+    write_las(tmp_path / "a.las", utm_points(), np.zeros(40, np.uint16))
+    (tmp_path / "cut.las").write_bytes((tmp_path / "a.las").read_bytes()[:-10])
+    with pytest.raises(PointCloudError, match=r"cut\.las: not a readable LAS/LAZ file"):
+        read_point_cloud(tmp_path / "cut.las")
+    (tmp_path / "a.laz").write_bytes((tmp_path / "a.las").read_bytes())
+    monkeypatch.setattr(laspy.LazBackend, "detect_available", staticmethod(lambda: ()))
+    with pytest.raises(PointCloudError,
+                       match=r"a\.laz: reading LAZ needs .*lazrs.*featnet-jax\[las\]"):
+        read_point_cloud(tmp_path / "a.laz")
+    monkeypatch.setitem(sys.modules, "laspy", None)        # as if the extra were not installed
+    with pytest.raises(PointCloudError, match=r"a\.las: reading LAS/LAZ needs the optional "
+                                              r"package laspy.*featnet-jax\[las\]"):
+        read_point_cloud(tmp_path / "a.las")

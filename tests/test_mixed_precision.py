@@ -9,7 +9,8 @@ import pytest
 
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.inference import detect_and_describe
-from featnet_jax.model import MIN_BF16_INPUTS, FeatNet, matmul
+from featnet_jax.layers import MIN_BF16_INPUTS, matmul
+from featnet_jax.model import FeatNet
 from featnet_jax.training import create_train_state, make_train_step
 
 
@@ -127,7 +128,7 @@ def test_train_step_bf16_runs_and_tracks_float32():
 
 def test_inference_config_sets_the_dtype_and_keeps_the_rest():
     from featnet_jax.errors import UserError
-    from featnet_jax.evaluation.protocol import inference_config
+    from featnet_jax.config import inference_config
 
     base = FeatNetConfig(nms_radius=0.3)
     c = inference_config(base, matmul_dtype="bfloat16")

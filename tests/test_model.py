@@ -6,7 +6,8 @@ import pytest
 
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.grouping import ball_query, group_points, rotate_z
-from featnet_jax.model import BatchNorm, FeatNet, pooled_dense
+from featnet_jax.layers import pooled_dense
+from featnet_jax.model import BatchNorm, FeatNet
 
 CFG = FeatNetConfig(nsample=32)
 

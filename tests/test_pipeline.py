@@ -57,9 +57,26 @@ def test_epoch_covers_anchors_and_triplet_rule(layout):
         assert len(set(trip[:, 0])) == len(trip)             # each anchor once per epoch
         np.testing.assert_array_equal(trip[:, 0], p.epoch_anchors(epoch)[: len(trip)])
         for a, pos, neg in trip:
-            assert pos in ds.positives(a)
+            assert pos in ds.positives(a) or pos == a      # the anchor may be its own positive
             assert neg != a and neg not in ds.non_negatives(a) and neg not in ds.positives(a)
     assert not np.array_equal(p.epoch_anchors(0), p.epoch_anchors(1))
+    others = pl.TripletPipeline(ds, SMALL.replace(anchor_as_positive=False))
+    trip = np.concatenate([others.triplets_at(s) for s in range(2 * others.steps_per_epoch)])
+    assert all(pos in ds.positives(a) and pos != a for a, pos, _ in trip)
+
+
+def test_anchor_as_own_positive(layout):
+    """With the original's rule some triplets pair a cloud with itself; both copies are
+    downsampled and augmented independently, and T_pos_to_anchor still maps one onto the other."""
+    ds, _ = layout
+    p = pl.TripletPipeline(ds, SMALL.replace(jitter=False, rotate_1d=True))
+    steps = [s for s in range(4 * p.steps_per_epoch)
+             if (lambda t: (t[:, 0] == t[:, 1]).any())(p.triplets_at(s))]
+    assert steps, "no anchor was drawn as its own positive"
+    b = p.batch_at(steps[0])
+    i = int(np.flatnonzero(p.triplets_at(steps[0])[:, 0] == p.triplets_at(steps[0])[:, 1])[0])
+    assert not np.allclose(b["anchor"][i], b["positive"][i], atol=1e-2)
+    assert _world_match(b) < 1e-3
 
 
 def _world_match(b, key_pos="positive", key_anc="anchor"):
@@ -72,11 +89,12 @@ def _world_match(b, key_pos="positive", key_anc="anchor"):
     return max(out)
 
 
-def test_T_pos_to_anchor_maps_positive_onto_anchor(layout):
+@pytest.mark.parametrize("order", pl.AUGMENT_ORDERS)
+def test_T_pos_to_anchor_maps_positive_onto_anchor(layout, order):
     """Anchor and positive clouds hold the same world points (a 300-point place, so with 512
     points every point is kept): mapped by T, each positive point lands on an anchor point."""
     ds, _ = layout
-    cfg = SMALL.replace(jitter=False, rotate_1d=True)
+    cfg = SMALL.replace(jitter=False, rotate_1d=True, augment_order=order)
     p = pl.TripletPipeline(ds, cfg)
     for step in range(3):
         b = p.batch_at(step)
@@ -84,7 +102,7 @@ def test_T_pos_to_anchor_maps_positive_onto_anchor(layout):
         eye = dict(b, T_pos_to_anchor=np.tile(np.eye(4, dtype=np.float32), (3, 1, 1)))
         assert _world_match(eye) > 0.5       # the test can fail: identity is wrong
     # with jitter, points move by at most clip * sqrt(3) each
-    b = pl.TripletPipeline(ds, SMALL.replace(rotate_1d=True)).batch_at(0)
+    b = pl.TripletPipeline(ds, SMALL.replace(rotate_1d=True, augment_order=order)).batch_at(0)
     assert _world_match(b) < 2 * 0.05 * np.sqrt(3) + 1e-3
 
 
@@ -121,12 +139,38 @@ def test_augmentations_properties():
         assert np.degrees(np.arccos((np.trace(R) - 1) / 2)) < np.degrees(0.18 * np.sqrt(3)) + 1e-6
         Z = pl.random_rotate_1d(rng)
         np.testing.assert_allclose(Z[2], [0, 0, 1, 0])
-    cfg = pl.PipelineConfig(jitter=False)
-    out, A = pl.augment(pts, rng, cfg)
-    np.testing.assert_allclose(out, pts @ A[:3, :3].T + A[:3, 3], atol=1e-5)
-    out, A = pl.augment(pts, rng, cfg.replace(shift=False, small_rotation=False))
-    np.testing.assert_array_equal(A, np.eye(4))
-    np.testing.assert_array_equal(out, pts)
+    for order in pl.AUGMENT_ORDERS:
+        cfg = pl.PipelineConfig(jitter=False, augment_order=order)
+        out, A = pl.augment(pts, rng, cfg)
+        np.testing.assert_allclose(out, pts @ A[:3, :3].T + A[:3, 3], atol=1e-5)
+        out, A = pl.augment(pts, rng, cfg.replace(shift=False, small_rotation=False))
+        np.testing.assert_array_equal(A, np.eye(4))
+        np.testing.assert_array_equal(out, pts)
+    with pytest.raises(DatasetError, match="augment_order 'nope'"):
+        pl.PipelineConfig(augment_order="nope")
+
+
+def test_augment_orders():
+    """The original's order draws Rotate1D first and jitters before the small rotation and the
+    shift (so the jitter is rotated with the cloud); the other order jitters last."""
+    pts = np.random.default_rng(0).normal(size=(300, 3)).astype(np.float32) * 5
+    cfg = pl.PipelineConfig(rotate_1d=True)
+    out, A = pl.augment(pts, np.random.default_rng(1), cfg)
+    rng = np.random.default_rng(1)
+    Z = pl.random_rotate_1d(rng)
+    n = pl.jitter(pts.astype(np.float64) @ Z[:3, :3].T, rng, 0.01, 0.05)
+    S = pl.random_small_rotation(rng, 0.06, 0.18)
+    t = pl.random_shift(rng, 0.1)
+    np.testing.assert_allclose(A, t @ S @ Z, atol=1e-12)
+    np.testing.assert_allclose(out, n @ (t @ S)[:3, :3].T + t[:3, 3], atol=1e-5)
+    old, A_old = pl.augment(pts, np.random.default_rng(1),
+                            cfg.replace(augment_order="rigid_then_jitter"))
+    rng = np.random.default_rng(1)
+    S = pl.random_small_rotation(rng, 0.06, 0.18)
+    Z = pl.random_rotate_1d(rng)
+    t = pl.random_shift(rng, 0.1)
+    np.testing.assert_allclose(A_old, t @ Z @ S, atol=1e-12)
+    assert np.abs(old - (pts @ A_old[:3, :3].T + A_old[:3, 3])).max() <= 0.05 + 1e-5
 
 
 def test_errors(tmp_path, layout):

@@ -10,16 +10,22 @@ import numpy as np
 import pytest
 
 from _cli import CACHE, EXAMPLE, REPO, run_cli
+from _street import street_pair
+from featnet_jax.datasets import get_dataset
+from featnet_jax.evaluation.metrics import is_success
+from featnet_jax.geometry import rre_deg, rte
 SMALL = ["--max_keypoints=64", "--ransac_max_iterations=1000"]
+#: the clouds as given: keypoints are points of the files, a shifted copy stays exact
+AS_GIVEN = ["--voxel_size=0"]
+#: exit status of a failed / untrusted registration (bad input: 2)
+FAILED = 3
 
 @pytest.fixture(scope="module")
 def clouds(tmp_path_factory):
     """A small street cloud (6 columns, 2,048 points) and its copy shifted by t = (4, -3, 0.5):
     without rotation every cluster is the same, so registration must recover t exactly."""
-    from featnet_jax.evaluation.protocol import _fallback_demo_pair
-
     d = tmp_path_factory.mktemp("clouds")
-    c1, _, _ = _fallback_demo_pair(3)
+    c1, _, _ = street_pair(3)
     c1 = c1[np.linalg.norm(c1, axis=1) < 12.0][:2048]
     t = np.array([4.0, -3.0, 0.5], np.float32)
     src = np.c_[c1, np.zeros_like(c1)].astype(np.float32)
@@ -35,8 +41,9 @@ def test_register_files_outputs(checkpoint, clouds, tmp_path):
     out, feat, viz = tmp_path / "r.json", tmp_path / "feat", tmp_path / "viz.png"
     r = run_cli("register", f"--src={d / 'src.bin'}", f"--tgt={d / 'tgt.bin'}",
                 f"--checkpoint={checkpoint}", f"--output={out}", f"--save_features={feat}",
-                f"--viz={viz}", "--icp", *SMALL)
+                f"--viz={viz}", "--icp", *SMALL, *AS_GIVEN)
     assert r.returncode == 0, r.stderr
+    assert "2048 points" in r.stdout and "ICP (point-to-plane" in r.stdout
     assert "transform (source -> target frame)" in r.stdout and "keypoints" in r.stdout
     res = json.loads(out.read_text())
     T = np.array(res["transform"])
@@ -54,33 +61,78 @@ def test_register_files_outputs(checkpoint, clouds, tmp_path):
     assert viz.read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.fixture(scope="module")
+def raw_scans(tmp_path_factory):
+    """A dense raw-like scan (the street cloud with 4 jittered copies of every point, 2 cm
+    noise, ~10k points) and its copy shifted by t = (4, -3, 0.4) (a multiple of the 0.2 m
+    voxel: both VoxelGrids alike), as a 4-column .bin (x y z reflectance), .ply and .pcd."""
+    import open3d as o3d
+
+    d = tmp_path_factory.mktemp("raw")
+    rng = np.random.default_rng(0)
+    c, _, _ = street_pair(3)
+    c = c[np.linalg.norm(c, axis=1) < 12.0][:2048].astype(np.float64)
+    dense = np.concatenate([c] + [c + rng.normal(0, 0.02, c.shape) for _ in range(4)])[:-1]
+    t = np.array([4.0, -3.0, 0.4])
+    files = {}
+    for name, pts in (("src", dense), ("tgt", dense + t)):
+        np.c_[pts, rng.uniform(0, 1, len(pts))].astype(np.float32).tofile(d / f"{name}.bin")
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        for ext in ("ply", "pcd"):
+            o3d.io.write_point_cloud(str(d / f"{name}.{ext}"), pc)
+    for ext in ("bin", "ply", "pcd"):
+        files[ext] = (d / f"src.{ext}", d / f"tgt.{ext}")
+    return files, t, len(dense)
+
+
+@pytest.mark.parametrize("ext", ["bin", "ply", "pcd"])
+def test_register_raw_scans_without_flags(checkpoint, raw_scans, tmp_path, ext):
+    """Raw dense scans register with no preparation flag (and no --cols: 10,239 rows of 4
+    columns fit no other column count): each step's counts are printed, the VoxelGrid thins
+    the cloud, and the shift is recovered."""
+    files, t, n = raw_scans
+    src, tgt = files[ext]
+    out = tmp_path / "r.json"
+    r = run_cli("register", f"--src={src}", f"--tgt={tgt}", f"--checkpoint={checkpoint}",
+                f"--output={out}", "--max_keypoints=64")
+    assert r.returncode == 0, r.stderr
+    assert f"{n} points -> " in r.stdout and "after VoxelGrid" in r.stdout
+    res = json.loads(out.read_text())
+    assert res["preparation"]["src"]["voxel_grid"] < n
+    T = np.array(res["transform"])
+    np.testing.assert_allclose(T[:3, 3], t, atol=0.1)
+    assert rre_deg(T, np.eye(4)) < 1.0
+
+
 def test_register_demo(checkpoint, tmp_path):
     cache = tmp_path / "xla_cache"
     r = run_cli("register", "--demo", f"--checkpoint={checkpoint}", "--num_points=2048", *SMALL,
                 f"--compilation_cache={cache}")
-    assert r.returncode in (0, 2), r.stderr
+    assert r.returncode in (0, FAILED), r.stderr
     assert any(cache.iterdir()), "--compilation_cache: no compiled executable was stored"
-    assert "error vs ground truth: RTE" in r.stdout
-    if r.returncode == 2:   # random weights may fail; then the message says why
-        assert "error:" in r.stderr and "Traceback" not in r.stderr
+    assert "error vs ground truth: RTE" in r.stdout and "after VoxelGrid" in r.stdout
+    if r.returncode == FAILED:   # random weights may fail; then the message says why
+        assert "registration failed:" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_register_failure_exit_code(checkpoint, clouds, tmp_path):
     """A source cloud packed into 20 cm yields a handful of keypoints at one spot: registration
-    fails with exit status 2 and a one-line message, and --output still records the failure."""
+    fails with its own exit status (3, bad input is 2) and a one-line message, and --output
+    still records the failure."""
     d, _ = clouds
     src = tmp_path / "blob.bin"
     blob = np.random.default_rng(0).uniform(0, 0.2, size=(2048, 3))
     np.c_[blob, np.zeros_like(blob)].astype(np.float32).tofile(src)
     out = tmp_path / "r.json"
     r = run_cli("register", f"--src={src}", f"--tgt={d / 'tgt.bin'}", f"--output={out}",
-                f"--checkpoint={checkpoint}", *SMALL)
-    assert r.returncode == 2
-    assert r.stderr.startswith("error: RANSAC found no model") or \
-        r.stderr.startswith("error: too few keypoints")
+                f"--checkpoint={checkpoint}", *SMALL, *AS_GIVEN)
+    assert r.returncode == FAILED
+    assert r.stderr.startswith(("registration failed: RANSAC found no model",
+                                "registration failed: too few keypoints",
+                                "registration failed: registration not trusted"))
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
     res = json.loads(out.read_text())
-    assert not res["success"] and res["failure"] in r.stderr
+    assert not res["success"] and res["failure_reason"] in r.stderr
 
 
 ERROR_DRIVER = """
@@ -140,14 +192,19 @@ def test_register_bad_input(checkpoint, clouds, tmp_path):
     assert "removed 500 of 500 points with NaN/Inf" in r.stderr     # the warning
 
 
-def test_register_example_pair(checkpoint, tmp_path):
+def test_register_example_pair(tmp_path):
+    """The shipped weights register the real pair (all 16,384 points, 1,024 keypoints; ~20 s):
+    the command succeeds and its transform is within the paper's success bounds of the ground
+    truth (measured: RTE 0.09 m, RRE 0.37 deg, 142 inliers, 1,921 iterations)."""
     if not (EXAMPLE / "oxford_270.bin").is_file():
         pytest.skip(f"{EXAMPLE} not present (the real Oxford example pair)")
     out = tmp_path / "r.json"
     r = run_cli("register", f"--src={EXAMPLE / 'oxford_456.bin'}",
-                f"--tgt={EXAMPLE / 'oxford_270.bin'}", f"--checkpoint={checkpoint}",
-                "--num_points=2048", f"--output={out}", *SMALL)
-    assert r.returncode in (0, 2), r.stderr
+                f"--tgt={EXAMPLE / 'oxford_270.bin'}", f"--output={out}")
+    assert r.returncode == 0, r.stderr
     res = json.loads(out.read_text())
+    assert res["success"] and res["failure_reason"] is None
     assert res["keypoints_src"] > 3 and res["putative_matches"] == res["keypoints_src"]
-    assert (r.returncode == 0) == res["success"]
+    (_, _, T_gt), = get_dataset("example", EXAMPLE).test_pairs()   # maps 456 into 270
+    T = np.array(res["transform"])
+    assert is_success(rte(T, T_gt), rre_deg(T, T_gt)), (rte(T, T_gt), rre_deg(T, T_gt))

@@ -12,7 +12,7 @@ import pytest
 
 import configs
 from experiments.train import apply_override
-from featnet_jax import train_loop
+from featnet_jax import optim, train_config, train_loop, warm_start
 from featnet_jax.checkpointing import PhaseCheckpointer, phase_dir, restore_variables
 from featnet_jax.errors import UserError
 
@@ -62,7 +62,7 @@ def test_resume_after_kill_matches_uninterrupted(data_dir, tmp_path):
     assert b["phases"]["full"]["start_step"] == 2 and b["phases"]["full"]["final_step"] == 4
     va, ca = restore_variables(tmp_path / "a", which="latest")
     vb, cb = restore_variables(tmp_path / "b", which="latest")
-    assert ca == cb == train_loop.model_config(cfg)
+    assert ca == cb == train_config.model_config(cfg)
     for x, y in zip(_leaves(va), _leaves(vb)):
         np.testing.assert_allclose(y, x, rtol=1e-6, atol=1e-7)
     # optimiser state too: the resumed run's final state equals the uninterrupted one's
@@ -92,7 +92,7 @@ def test_plan_packing_from_the_first_batches(data_dir):
     from featnet_jax.sharding import make_mesh
     from featnet_jax.training import batch_clusters
     cfg = _config(data_dir, **{"packing.step": 4})
-    model = train_loop.model_config(cfg)
+    model = train_config.model_config(cfg)
     pipeline = train_loop.make_pipeline(cfg, get_dataset(cfg.dataset, cfg.data_dir), "full")
     rng = jax.random.key(0)
     mesh = make_mesh(jax.devices()[:1])
@@ -118,12 +118,12 @@ def test_full_phase_starts_from_pretrained_descriptor(data_dir, tmp_path):
     cfg = _config(data_dir, pretrain_steps=2)
     train_loop.train_and_evaluate(cfg, tmp_path, phase="pretrain", progress=False)
     pre, _ = restore_variables(tmp_path, which="latest")
-    tx, _ = train_loop.make_optimizer(cfg.optimizer, 4)
-    mcfg = train_loop.model_config(cfg)
+    tx, _ = optim.make_optimizer(cfg.optimizer, 4)
+    mcfg = train_config.model_config(cfg)
     key, _ = jax.random.split(jax.random.fold_in(jax.random.key(cfg.seed), 1))  # the loop's
     fresh = train_loop._initial_state(mcfg, key, tx, cfg.num_points)
     fresh_det = _leaves(fresh.params["detector"])
-    state = train_loop._descriptor_from(phase_dir(tmp_path, "pretrain"), fresh)
+    state = warm_start.init_from_run(phase_dir(tmp_path, "pretrain"), fresh)
     for x, y in zip(_leaves(state.params["descriptor"]), _leaves(pre["params"]["descriptor"])):
         np.testing.assert_array_equal(x, y)
     for x, y in zip(_leaves(state.batch_stats["descriptor"]),
@@ -157,34 +157,20 @@ def test_nan_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, monkeypatc
     assert ckpt.all_steps() == [2]
 
 
-def test_group_cluster_matches_reference():
-    rng = np.random.default_rng(0)
-    pts = rng.uniform(-3, 3, (200, 3)).astype(np.float32)
-    g, ok = train_loop.group_cluster(pts, 2.0, 8)
-    inside = [i for i in range(200) if np.linalg.norm(pts[i]) <= 2.0][:8]
-    assert ok and len(inside) == 8
-    np.testing.assert_allclose(g, pts[inside] / 2.0)
-    g, ok = train_loop.group_cluster(pts[np.linalg.norm(pts, axis=1) > 2.0][:50], 2.0, 8)
-    assert not ok and not g.any()
-    few = np.array([[0.5, 0, 0], [3, 3, 3], [0, 0.2, 0]], np.float32)
-    g, ok = train_loop.group_cluster(few, 2.0, 4)
-    np.testing.assert_allclose(g, np.array([few[0], few[2], few[0], few[0]]) / 2.0)
-
-
 def test_schedules_and_phase_lengths():
     c = configs.get_config("oxford")
     assert (c.batch_size, c.num_points, c.model.num_clusters, c.model.nsample) == (6, 4096, 512, 64)
     assert c.optimizer.lr == 1e-5 and c.loss == "weak"
-    assert train_loop.phase_steps(c, "pretrain", steps_per_epoch=100) == 200   # 2 epochs
+    assert train_config.phase_steps(c, "pretrain", steps_per_epoch=100) == 200   # 2 epochs
     c.pretrain_steps = 7
-    assert train_loop.phase_steps(c, "pretrain", steps_per_epoch=100) == 7
+    assert train_config.phase_steps(c, "pretrain", steps_per_epoch=100) == 7
     o = configs.get_config("synthetic").optimizer
-    s = train_loop.make_schedule(o, 1000)
+    s = optim.make_schedule(o, 1000)
     assert float(s(0)) == pytest.approx(o.lr / o.warmup_steps, rel=1e-4)
     assert float(s(o.warmup_steps)) == pytest.approx(o.lr, rel=1e-4)
     assert float(s(1000)) == pytest.approx(o.lr * o.final_lr_fraction, rel=1e-4)
     o.schedule, o.warmup_steps, o.decay_every, o.decay_rate = "step", 0, 10, 0.5
-    s = train_loop.make_schedule(o, 1000)
+    s = optim.make_schedule(o, 1000)
     assert float(s(9)) == pytest.approx(o.lr, rel=1e-4)
     assert float(s(25)) == pytest.approx(o.lr / 4, rel=1e-4)
 
@@ -192,7 +178,7 @@ def test_schedules_and_phase_lengths():
 def test_configs_and_overrides():
     for name in configs.CONFIGS:
         c = configs.get_config(name)
-        assert train_loop.model_config(c).num_clusters == c.model.num_clusters
+        assert train_config.model_config(c).num_clusters == c.model.num_clusters
         assert "python -m experiments.train" in sys.modules[configs.CONFIGS[name]].__doc__
     c = configs.get_config("tiny")
     apply_override(c, "optimizer.lr=1e-4")
@@ -208,7 +194,7 @@ def test_configs_and_overrides():
         configs.get_config("nope")
     c.loss = "bogus"
     with pytest.raises(UserError, match="unknown loss"):
-        train_loop.phase_loss(c, "full")
+        train_config.phase_loss(c, "full")
 
 
 def test_cli_errors(tmp_path):

@@ -1,10 +1,15 @@
 """The jitted train step: overfitting a tiny synthetic triplet set, modes, losses, state."""
 import jax
+import ml_collections
 import numpy as np
 import optax
 import pytest
 
+import configs
 from featnet_jax.config import FeatNetConfig
+from featnet_jax.errors import UserError
+from featnet_jax.optim import make_optimizer
+from featnet_jax.train_config import model_config, phase_loss
 from featnet_jax.training import TrainState, create_train_state, make_train_step
 
 CFG = FeatNetConfig(num_clusters=32, nsample=16, radius=1.0)
@@ -93,8 +98,6 @@ def test_bad_mode():
 
 
 def test_match_detector_loss_trains_the_detector_only():
-    from featnet_jax.train_loop import make_optimizer
-    import ml_collections
     cfg = CFG.replace(detector_loss="match", pose_weighting="attention")
     opt = ml_collections.ConfigDict({"name": "adam", "lr": 3e-3, "schedule": "constant",
                                      "trainable": "detector"})
@@ -127,9 +130,6 @@ def test_match_detector_loss_needs_poses():
     state = create_train_state(jax.random.PRNGKey(0), cfg, optax.adam(1e-3))
     with pytest.raises(ValueError, match="pose"):
         make_train_step(cfg, "full", "weak")(state, _batch(), jax.random.PRNGKey(0))
-    from featnet_jax.errors import UserError
-    from featnet_jax.train_loop import make_optimizer
-    import ml_collections
     with pytest.raises(UserError, match="trainable"):
         make_optimizer(ml_collections.ConfigDict({"lr": 1e-3, "trainable": "head"}), 10)
     with pytest.raises(ValueError, match="pose_weighting"):
@@ -137,8 +137,6 @@ def test_match_detector_loss_needs_poses():
     with pytest.raises(ValueError, match="detector_loss"):
         CFG.replace(detector_loss="sharp")
     # from a training config: one clear UserError line each, before anything is compiled
-    import configs
-    from featnet_jax.train_loop import model_config, phase_loss
     c = configs.get_config("synthetic")
     c.model.detector_loss = "sharp"
     with pytest.raises(UserError, match="config.model: detector_loss"):

@@ -7,7 +7,8 @@ some of these parts of the original's layouts (REFERENCE.md "Data formats"):
 * registration test pairs (``test_models/``) -> :class:`Dataset` (every reader has them);
 * cluster pairs (``clusters/``), for descriptor validation (optional).
 
-``DATASETS`` maps a name (``"oxford"``, ``"synthetic"``, ``"kitti"``, ``"generic"``) to its class.
+``DATASETS`` maps a name (``"oxford"``, ``"synthetic"``, ``"kitti"``, ``"generic"``,
+``"example"``) to its class; training and evaluation commands look readers up here.
 """
 from __future__ import annotations
 
@@ -125,10 +126,3 @@ def read_layout_bin(path: str | os.PathLike, cols: int = LAYOUT_COLUMNS) -> np.n
     return arr
 
 
-def write_layout_bin(path: str | os.PathLike, array: np.ndarray) -> None:
-    """Write ``array (N, C)`` as float32 row-major ``.bin`` (atomically: temp file + rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    np.ascontiguousarray(array, dtype=np.float32).tofile(tmp)
-    os.replace(tmp, path)

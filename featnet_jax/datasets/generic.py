@@ -26,7 +26,7 @@ class GenericDataset:
 
     Args:
       root: the folder.
-      cols: column count of ``.bin`` files (3, 4 or 6; None: the reader's default, 6).
+      cols: column count of ``.bin`` files (3, 4 or 6; None: inferred per file by the reader).
     """
 
     name = "generic"
@@ -51,7 +51,8 @@ class GenericDataset:
         from featnet_jax.io import read_point_cloud
 
         pc = read_point_cloud(self.paths[index], cols=self.cols)
-        return pc.points if pc.extra is None else np.concatenate([pc.points, pc.extra], axis=1)
+        points = pc.points.astype(np.float32)   # the reader keeps float64 coordinates
+        return points if pc.extra is None else np.concatenate([points, pc.extra], axis=1)
 
     def test_pairs(self) -> Iterator[tuple[int, int, np.ndarray]]:
         gt = self.root / "groundtruths.txt"

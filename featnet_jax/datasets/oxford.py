@@ -8,8 +8,9 @@ Layout under ``root`` (REFERENCE.md "Data formats", docs/ARCHITECTURE.md "Datase
 * ``train/poses.txt`` (simulator only, optional): a header, then ``idx`` + 12 numbers, the
   row-major 3x4 exact pose of the cloud's local frame in the world (enables pose supervision).
 * ``train/metadata.txt`` (optional): a header, then ``idx x y z`` noisy positions.
-* ``clusters/filenames.txt``: a header, then per pair ``0_0.bin 0_1.bin 1`` (1 matching,
-  0 non-matching); clusters ``clusters/{i}_{0,1}.bin``, centred at the origin, 4 m radius.
+* ``clusters/filenames.txt``: a header, then one line per pair whose last token is 1 (matching)
+  or 0 (non-matching), e.g. ``0_0.bin 0_1.bin 1``; clusters ``clusters/{i}_{0,1}.bin`` named
+  from the pair's line number (as the original), centred at the origin, 4 m radius.
 * ``test_models/{idx}.bin`` + ``test_models/groundtruths.txt`` (tab separated, header
   ``idx1 idx2 t_1 t_2 t_3 q_1 q_2 q_3 q_4``, quaternion w x y z; maps cloud idx2 into idx1's frame).
 
@@ -194,8 +195,20 @@ def read_groundtruths(path: str | os.PathLike) -> list[tuple[int, int, np.ndarra
     return pairs
 
 
+def cluster_file_names(pair: int) -> tuple[str, str]:
+    """The two cluster files of pair number ``pair`` (0-based): ``{pair}_0.bin``, ``{pair}_1.bin``."""
+    return f"{pair}_0.bin", f"{pair}_1.bin"
+
+
 def read_cluster_index(path: str | os.PathLike) -> list[tuple[str, str, int]]:
-    """``clusters/filenames.txt`` -> ``[(file0, file1, label)]``, label 1 matching / 0 not."""
+    """``clusters/filenames.txt`` -> ``[(file0, file1, label)]``, label 1 matching / 0 not.
+
+    As the original reads it: after the header line, data line ``i`` (0-based; blank lines are
+    skipped) is pair ``i``, its label is the line's *last* token, and its files are named from
+    the line number (:func:`cluster_file_names`); the other tokens are ignored, so lines of one
+    token (the original's own files) and of three (``0_0.bin 0_1.bin 1``, the simulator's) both
+    work. Raises :class:`DatasetError` naming file and line for a last token other than 0 or 1.
+    """
     path = Path(path)
     require_file(path, "cluster pair index filenames.txt")
     lines = path.read_text().splitlines()
@@ -204,11 +217,11 @@ def read_cluster_index(path: str | os.PathLike) -> list[tuple[str, str, int]]:
         toks = line.split()
         if not toks:
             continue
-        if len(toks) != 3 or toks[2] not in ("0", "1"):
+        if toks[-1] not in ("0", "1"):
             raise DatasetError(
-                f"{path}:{i}: expected 'file_0.bin file_1.bin label' with label 0 or 1, "
+                f"{path}:{i}: the last token of a pair line must be its label, 0 or 1, "
                 f"got {line.strip()!r}")
-        pairs.append((toks[0], toks[1], int(toks[2])))
+        pairs.append((*cluster_file_names(len(pairs)), int(toks[-1])))
     if not pairs:
         raise DatasetError(f"{path}: no cluster pairs after the header line")
     return pairs
@@ -311,13 +324,25 @@ class OxfordDataset:
         return np.array([i for i, e in enumerate(self.entries)
                          if e.positives.size and n - self._excluded(i).size > 0], dtype=np.int64)
 
-    def sample_triplet(self, anchor: int, rng: np.random.Generator) -> tuple[int, int, int]:
-        """``(anchor, positive, negative)``: positive uniform over the anchor's positives,
-        negative uniform over the clouds that are neither positive nor non-negative."""
+    def sample_triplet(self, anchor: int, rng: np.random.Generator,
+                       anchor_as_positive: bool = True) -> tuple[int, int, int]:
+        """``(anchor, positive, negative)`` line indices.
+
+        The positive is uniform over the anchor's positives and, with ``anchor_as_positive``
+        (the original's rule: ``oxford_generate_train_cases.m`` takes every cloud with d < 5 m,
+        the anchor itself included), the anchor itself: then both members of the pair are the
+        same cloud, downsampled and augmented independently. The negative is uniform over the
+        clouds that are neither the anchor, a positive nor a non-negative. An anchor still needs
+        one positive other than itself (:meth:`valid_anchors`).
+        """
         e = self.entries[anchor]
         if not e.positives.size:
             raise DatasetError(f"{self.train_dir / 'train.txt'}:{anchor + 1}: cloud has no positives")
-        pos = int(e.positives[rng.integers(e.positives.size)])
+        if anchor_as_positive:
+            k = int(rng.integers(e.positives.size + 1))     # k == size: the anchor itself
+            pos = int(anchor) if k == e.positives.size else int(e.positives[k])
+        else:
+            pos = int(e.positives[rng.integers(e.positives.size)])
         excluded = self._excluded(anchor)
         n = self.num_train
         if excluded.size >= n:

@@ -2,9 +2,14 @@
 
 Protocol (REFERENCE.md "Training protocol", paper Sec. 4 / 5.1): each cloud of a triplet is
 cropped to R = 20 m around its origin, randomly downsampled to 4,096 points (random points
-duplicated when fewer), then augmented independently: jitter (sigma 0.01, clip 0.05), shift
-(uniform +-0.1 m per axis), small rotation (per-axis angle sigma 0.06 rad, clip 0.18) and, in the
-second training phase, a full random rotation about z ("Rotate1D").
+duplicated when fewer), then augmented independently, in the original's order: in the second
+training phase a full random rotation about z ("Rotate1D"), then jitter (sigma 0.01, clip 0.05),
+a small rotation (per-axis angle sigma 0.06 rad, clip 0.18) and a shift (uniform +-0.1 m per
+axis). ``PipelineConfig.augment_order="rigid_then_jitter"`` keeps this project's earlier order
+(small rotation, Rotate1D, shift, then jitter; the shipped weights were trained with it).
+
+Triplets (:meth:`OxfordDataset.sample_triplet`): as in the original, an anchor may be its own
+positive (``PipelineConfig.anchor_as_positive``).
 
 The rigid part of the augmentation of every cloud is tracked, so that with exact poses
 (``train/poses.txt``, simulator only) the batch carries ``T_pos_to_anchor``, the transform mapping
@@ -33,6 +38,9 @@ from featnet_jax.datasets.base import TrainingDataset
 from featnet_jax.errors import DatasetError, PointCloudError
 from featnet_jax.geometry import make_transform, rotation_z
 
+#: Orders of the augmentations (``PipelineConfig.augment_order``); the first is the default.
+AUGMENT_ORDERS = ("original", "rigid_then_jitter")
+
 
 @dataclasses.dataclass(frozen=True)
 class PipelineConfig:
@@ -48,6 +56,12 @@ class PipelineConfig:
       small_rotation: rotate by per-axis angles ~ N(0, rotation_sigma) clipped to
         +-rotation_clip radians (0.06 / 0.18).
       rotate_1d: full uniform rotation about z (second phase only in the paper).
+      augment_order: ``"original"`` (the original code's: Rotate1D, jitter, small rotation,
+        shift) or ``"rigid_then_jitter"`` (small rotation, Rotate1D, shift, then jitter: this
+        project's order before, kept to reproduce runs made with it, the shipped weights'
+        among them). The two differ in the random draws and in whether the jitter is rotated.
+      anchor_as_positive: the anchor itself is one of its positive candidates (the original's
+        d < 5 m includes d = 0); False: only the other clouds of its positives.
       seed: seed of the anchor order, triplet sampling and augmentations.
       prefetch: batches computed ahead in background threads.
       num_threads: background threads.
@@ -66,10 +80,17 @@ class PipelineConfig:
     rotation_sigma: float = 0.06
     rotation_clip: float = 0.18
     rotate_1d: bool = False
+    augment_order: str = "original"
+    anchor_as_positive: bool = True
     seed: int = 0
     prefetch: int = 4
     num_threads: int = 2
     cache_size: int | None = None
+
+    def __post_init__(self):
+        if self.augment_order not in AUGMENT_ORDERS:
+            raise DatasetError(f"augment_order {self.augment_order!r}: choose one of "
+                               f"{', '.join(AUGMENT_ORDERS)}")
 
     def replace(self, **kwargs) -> "PipelineConfig":
         return dataclasses.replace(self, **kwargs)
@@ -128,9 +149,16 @@ def augment(points: np.ndarray, rng: np.random.Generator,
             config: PipelineConfig) -> tuple[np.ndarray, np.ndarray]:
     """Augment one cloud ``(N, 3)`` float32 -> ``(points', A (4, 4) float64)``.
 
-    ``points' = A(points) + jitter``: small rotation, then Rotate1D, then shift (the rigid part
-    ``A``), then jitter; each step only when enabled in ``config``.
+    Each step only when enabled in ``config``; ``A`` is the rigid part (it maps the input
+    points onto ``points'`` up to the jitter), in the order ``config.augment_order`` says:
+
+    * ``"original"``: Rotate1D ``Z``, jitter ``n``, small rotation ``S``, shift ``t``:
+      ``points' = t(S(Z points + n))``, ``A = t S Z`` (the jitter is rotated by ``S``);
+    * ``"rigid_then_jitter"``: small rotation, Rotate1D, shift, then jitter:
+      ``points' = A(points) + n``, ``A = t Z S``.
     """
+    if config.augment_order == "original":
+        return _augment_original(points, rng, config)
     A = np.eye(4)
     if config.small_rotation:
         A = random_small_rotation(rng, config.rotation_sigma, config.rotation_clip) @ A
@@ -142,6 +170,22 @@ def augment(points: np.ndarray, rng: np.random.Generator,
     if config.jitter:
         out = jitter(out, rng, config.jitter_sigma, config.jitter_clip)
     return out, A
+
+
+def _augment_original(points: np.ndarray, rng: np.random.Generator,
+                      config: PipelineConfig) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`augment` in the original's order (Rotate1D, jitter, small rotation, shift)."""
+    Z = random_rotate_1d(rng) if config.rotate_1d else np.eye(4)
+    out = points.astype(np.float64) @ Z[:3, :3].T
+    if config.jitter:
+        out = jitter(out, rng, config.jitter_sigma, config.jitter_clip)
+    B = np.eye(4)                      # the rigid steps after the jitter
+    if config.small_rotation:
+        B = random_small_rotation(rng, config.rotation_sigma, config.rotation_clip) @ B
+    if config.shift:
+        B = random_shift(rng, config.shift_range) @ B
+    out = (out @ B[:3, :3].T + B[:3, 3]).astype(np.float32)
+    return out, B @ Z
 
 
 def relative_transform(P_anchor: np.ndarray, P_positive: np.ndarray, A_anchor: np.ndarray,
@@ -211,7 +255,8 @@ class TripletPipeline:
         for b in range(B):
             slot = index * B + b
             rng = self._item_rng(epoch, slot)
-            yield self.dataset.sample_triplet(int(order[slot]), rng), rng
+            yield self.dataset.sample_triplet(
+                int(order[slot]), rng, anchor_as_positive=self.config.anchor_as_positive), rng
 
     def batch_at(self, step: int) -> dict[str, np.ndarray]:
         """Batch number ``step`` (0-based, over epochs): a pure function of (seed, step)."""

@@ -24,10 +24,18 @@ from scipy.spatial import cKDTree
 
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.features import Features
+from featnet_jax.grouping import ball_query, group_points
+from featnet_jax.inference import detect_and_describe
+from featnet_jax.model import FeatNet
 
 
 class BaselineConfig(NamedTuple):
-    """Settings of the handcrafted baselines (tuned on the Oxford example pair, see README).
+    """Settings of the handcrafted baselines.
+
+    The ISS and normal / FPFH parameters below were tuned on the real Oxford example pair
+    (``data/3dfeatnet_example``), the pair of README's first table, and not re-tuned on
+    synthetic validation data: ISS + FPFH figures on that pair are not held-out (README says
+    so where the baselines are reported).
 
     Attributes:
       normal_radius: normal estimation radius, metres (issue: 1 m).
@@ -160,19 +168,15 @@ def fpfh_descriptors(points: np.ndarray, indices: np.ndarray, normals: np.ndarra
 
 @functools.partial(jax.jit, static_argnames=("config",))
 def _describe_at_jit(variables, points, keypoints, key, config: FeatNetConfig):
-    from featnet_jax.grouping import ball_query, group_points
-    from featnet_jax.model import FeatNet
+    """(descriptors (K, d), attention (K,), orientation (K,) radians) at ``keypoints (K, 3)``."""
     model = FeatNet(config)
-    k_det, k_desc = (None, None) if key is None else tuple(jax.random.split(key))
-    from featnet_jax.orientation import cluster_angles
-    idx, counts = ball_query(points, keypoints, config.radius, config.nsample, key=k_det,
+    k_ball = None if key is None else jax.random.split(key)[0]
+    idx, counts = ball_query(points, keypoints, config.radius, config.nsample, key=k_ball,
                              chunk_size=config.chunk_size)
     grouped = group_points(points, keypoints, idx, config.radius)
     attention, learned = model.apply(variables, grouped, False, method=FeatNet.detect)
-    orientation = cluster_angles(learned, grouped, counts, config.orientation,
-                                 config.use_rotation)
-    canon = group_points(points, keypoints, idx, config.radius, angles=orientation)
-    desc = model.apply(variables, canon, False, method=FeatNet.describe)
+    orientation, desc = model.apply(variables, grouped, counts, learned, False,
+                                    config.use_rotation, method=FeatNet.orient_and_describe)
     return desc, attention, orientation
 
 
@@ -230,7 +234,6 @@ MethodFn = Callable[..., Features]
 
 
 def method_ours(points, variables, config, rng, key, cfg):
-    from featnet_jax.inference import detect_and_describe
     return to_numpy(detect_and_describe(variables, jnp.asarray(points, jnp.float32), key=key,
                                         config=config))
 

@@ -13,10 +13,13 @@ Output (``out/``): ``train/`` (``train.txt``, ``metadata.txt`` noisy GPS, ``pose
 """
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import json
 import multiprocessing as mp
 import os
+import signal
+import sys
 import time
 
 import numpy as np
@@ -26,7 +29,9 @@ from tqdm import tqdm
 
 from featnet_jax.errors import DatasetError
 from featnet_jax.geometry import make_transform, rotation_z
+from featnet_jax.io import write_bin
 from featnet_jax.sim import clouds, layouts
+from featnet_jax.sim.completion import MARKER, SETTINGS
 from featnet_jax.sim.presets import Preset
 from featnet_jax.sim.sensors import PushBroom, Scene, Spinning
 from featnet_jax.sim.trajectory import make_drive
@@ -62,8 +67,10 @@ def _offset(w: int) -> np.ndarray:
     return np.array([WORLD_OFFSET * w, 0.0, 0.0])
 
 
-def _scan_stream(world: World, rng: np.random.Generator, s0: float, s1: float):
-    """Push-broom line scans of one traversal -> world points, sensor origins, route distance."""
+def scan_stream(world: World, rng: np.random.Generator, s0: float, s1: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Push-broom line scans of one traversal of ``world`` from route distance ``s0`` to ``s1``
+    (metres) -> ``(world points (P, 3), sensor origins (P, 3), route distance (P,))``, metres."""
     scene = Scene({**world.static, **world.traversal_meshes(rng)})
     drive = make_drive(world, rng, s0, s1, PushBroom.rate_hz)
     pts, org, line = PushBroom().scan(scene, drive.poses, drive.speed, rng)
@@ -80,7 +87,10 @@ def _scan_stream(world: World, rng: np.random.Generator, s0: float, s1: float):
     return move(pts), move(org), drive.s[line]
 
 
-def _windows(stream, starts, window):
+def scan_windows(stream: tuple[np.ndarray, np.ndarray, np.ndarray], starts, window: float):
+    """One cloud per start of :func:`scan_stream`'s points scanned within route distance
+    ``[start, start + window)`` metres: yields :func:`clouds.assemble`'s ``(cloud (M, 6) float32
+    in a local frame, centre (3,) of that frame in the world)``."""
     pts, org, s = stream
     order = np.argsort(s, kind="stable")
     pts, org, s = pts[order], org[order], s[order]
@@ -119,11 +129,11 @@ def unit_train(job: Job, w: int, j: int) -> None:
     rng = np.random.default_rng([job.seed, w, j, 0])
     K = n_train_clouds(p)
     starts = MARGIN + p.cloud_spacing * np.arange(K)
-    stream = _scan_stream(world, rng, MARGIN - 1.0, MARGIN + p.route_length + 1.0)
+    stream = scan_stream(world, rng, MARGIN - 1.0, MARGIN + p.route_length + 1.0)
     rels, centres = [], []
-    for k, (cloud, c) in enumerate(_windows(stream, starts, p.window)):
+    for k, (cloud, c) in enumerate(scan_windows(stream, starts, p.window)):
         rel = f"w{w:02d}_t{j:02d}/{k:03d}.bin"
-        layouts.write_cloud(os.path.join(job.out, "train", rel), cloud)
+        write_bin(os.path.join(job.out, "train", rel), cloud)
         rels.append(rel)
         centres.append(c)
     centres = np.asarray(centres) + _offset(w)
@@ -141,15 +151,15 @@ def unit_test(job: Job, w: int, jt: int) -> None:
     span = (K - 1) * p.test_spacing + p.window + 5.0
     start = MARGIN + np.random.default_rng([job.seed, w, 9]).uniform(0, max(0.0, p.route_length - span))
     starts = start + rng.uniform(0, 5.0) + p.test_spacing * np.arange(K)
-    stream = _scan_stream(world, rng, start - 1.0, start + span + 1.0)
+    stream = scan_stream(world, rng, start - 1.0, start + span + 1.0)
     idxs, centres, rots = [], [], []
-    for k, (cloud, c) in enumerate(_windows(stream, starts, p.window)):
+    for k, (cloud, c) in enumerate(scan_windows(stream, starts, p.window)):
         idx = (w * p.test_traversals + jt) * K + k
         R = rotation_z(rng.uniform(0, 2 * np.pi))
         if len(cloud) > TEST_POINTS:
             cloud = cloud[np.sort(rng.choice(len(cloud), TEST_POINTS, replace=False))]
         out = np.c_[cloud[:, :3] @ R.T, cloud[:, 3:] @ R.T]
-        layouts.write_cloud(os.path.join(job.out, "test_models", f"{idx}.bin"), out)
+        write_bin(os.path.join(job.out, "test_models", f"{idx}.bin"), out)
         idxs.append(idx)
         centres.append(c + _offset(w))
         rots.append(R)
@@ -210,8 +220,8 @@ def unit_clusters(job: Job, w: int) -> None:
                 break
         else:
             raise DatasetError(f"could not sample cluster pair {first + i} in world {w}")
-        layouts.write_cloud(os.path.join(job.out, "clusters", f"{first + i}_0.bin"), ca)
-        layouts.write_cloud(os.path.join(job.out, "clusters", f"{first + i}_1.bin"), cb)
+        write_bin(os.path.join(job.out, "clusters", f"{first + i}_0.bin"), ca)
+        write_bin(os.path.join(job.out, "clusters", f"{first + i}_1.bin"), cb)
         labels.append(int(match))
     layouts.write_npz(_record(job, f"clusters_w{w:02d}"), labels=np.asarray(labels, dtype=np.int64))
 
@@ -231,7 +241,7 @@ def unit_kitti(job: Job, q: int) -> None:
     for i in range(n):
         V = drive.poses[i] @ make_transform(np.eye(3), [0.0, 0.0, sensor.mount_z])
         pts, refl = sensor.scan(scene, drive.poses[i], rng)
-        layouts.write_cloud(os.path.join(seq, "velodyne", f"{i:06d}.bin"), np.c_[pts, refl])
+        write_bin(os.path.join(seq, "velodyne", f"{i:06d}.bin"), np.c_[pts, refl])
         velo_poses.append(V)
     layouts.write_kitti_calib(os.path.join(seq, "calib.txt"))
     layouts.write_text(os.path.join(seq, "times.txt"), [f"{t:.6e}" for t in drive.times[:n]])
@@ -259,6 +269,21 @@ def _unit_name(kind, a) -> str:
 # --------------------------------------------------------------------------- driver
 
 
+PR_SET_PDEATHSIG = 1   # prctl(2) option (linux/prctl.h): a signal for when the parent dies
+
+
+def _init_worker(parent: int) -> None:
+    """Set-up of a pool worker: Ctrl-C is the parent's to handle (leaving the pool terminates
+    its workers), and on Linux the worker gets SIGTERM, whose default action ends it quietly,
+    when the parent dies (``kill -9`` included), instead of finishing its unit and dying on a
+    ``BrokenPipeError`` traceback when it sends the result."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() != parent:   # the parent died before prctl took effect
+            os._exit(0)
+
+
 def _config(job: Job) -> dict:
     return {"version": VERSION, "seed": job.seed, "preset": dataclasses.asdict(job.preset)}
 
@@ -267,8 +292,8 @@ def generate(out: str, preset: Preset, seed: int, workers: int = 2, progress: bo
     """Generate (or resume) the dataset in ``out``; returns the summary written to ``out/COMPLETE``."""
     job = Job(os.path.abspath(out), int(seed), preset)
     cfg = _config(job)
-    marker = os.path.join(job.out, "COMPLETE")
-    cfg_path = os.path.join(job.out, ".config.json")
+    marker = os.path.join(job.out, MARKER)
+    cfg_path = os.path.join(job.out, SETTINGS)
     if os.path.exists(cfg_path):
         with open(cfg_path) as f:
             old = json.load(f)
@@ -296,7 +321,7 @@ def generate(out: str, preset: Preset, seed: int, workers: int = 2, progress: bo
         bar = tqdm(total=len(units), initial=len(units) - len(todo), desc=name, disable=not progress)
         if workers > 1 and len(todo) > 1:
             ctx = mp.get_context("fork")
-            with ctx.Pool(min(workers, len(todo))) as pool:
+            with ctx.Pool(min(workers, len(todo)), _init_worker, (os.getpid(),)) as pool:
                 for _ in pool.imap_unordered(_run, todo):
                     bar.update()
         else:

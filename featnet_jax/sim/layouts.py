@@ -22,11 +22,6 @@ def write_atomic(path: str, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def write_cloud(path: str, cloud: np.ndarray) -> None:
-    """float32 rows (``x y z nx ny nz`` or ``x y z reflectance``)."""
-    write_atomic(path, np.ascontiguousarray(cloud, dtype=np.float32).tobytes())
-
-
 def write_npz(path: str, **arrays) -> None:
     buf = io.BytesIO()
     np.savez(buf, **arrays)

@@ -1,0 +1,72 @@
+"""Warm start of the full phase: the descriptor (or the whole network) of an earlier run.
+
+The paper's phase 2 starts from the descriptor trained in phase 1 with a freshly initialised
+detector (Sec. 4; REFERENCE.md "Training protocol"). ``config.init_from`` names another run to
+start from instead, and ``config.init_parts = "all"`` takes its whole network (to continue a
+run under a changed setting such as ``model.orientation``).
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from featnet_jax.checkpointing import phase_dir, restore_variables
+from featnet_jax.errors import CheckpointError
+
+log = logging.getLogger(__name__)
+
+#: what ``init_parts`` may take from the earlier run.
+INIT_PARTS = ("descriptor", "all")
+
+
+def init_from_run(path: Path, state, parts: str = "descriptor"):
+    """``state`` with the parameters and BN statistics of the run at ``path``: the descriptor's
+    (``parts="descriptor"``, the paper's phase 2), or the whole network's (``parts="all"``).
+
+    Args:
+      path: a workdir, its ``checkpoints/``, a phase folder or a weights file
+        (``checkpointing.restore_variables``); its latest checkpoint is read.
+      state: the fresh ``training.TrainState`` of this run.
+      parts: one of :data:`INIT_PARTS`.
+    Raises:
+      CheckpointError: a bad ``parts``, or weights whose shapes do not fit this config.
+    """
+    if parts not in INIT_PARTS:
+        raise CheckpointError(f"init_parts must be 'descriptor' or 'all', got {parts!r}")
+    variables, _ = restore_variables(path, which="latest")
+    params = dict(state.params)
+    stats = dict(state.batch_stats)
+    for name in (("descriptor",) if parts == "descriptor" else tuple(params)):
+        params[name] = variables["params"][name]
+        if name in variables["batch_stats"]:
+            stats[name] = variables["batch_stats"][name]
+    fresh = jax.tree_util.tree_map(np.shape, state.params)
+    loaded = jax.tree_util.tree_map(np.shape, params)
+    if fresh != loaded:
+        raise CheckpointError(f"{path}: the {parts} of that run does not fit this config "
+                              f"(different descriptor_dim or layer widths)")
+    params = jax.tree_util.tree_map(jnp.asarray, params)
+    stats = jax.tree_util.tree_map(jnp.asarray, stats)
+    return state.replace(params=params, batch_stats=stats)
+
+
+def warm_start_full(config: ml_collections.ConfigDict, workdir: Path, state):
+    """The fresh state of a full phase, initialised from ``config.init_from`` (default: this
+    run's pretrain checkpoints) as ``config.init_parts`` says; unchanged, with a warning, when
+    there is nothing to start from."""
+    src = config.get("init_from") or ""
+    src = Path(src) if src else phase_dir(workdir, "pretrain")
+    if src.exists() and (not src.is_dir() or any(src.iterdir())):
+        parts = config.get("init_parts") or "descriptor"
+        state = init_from_run(src, state, parts)
+        log.info("full: %s initialised from %s%s", parts, src,
+                 ", detector fresh" if parts == "descriptor" else "")
+        return state
+    log.warning("full: no pretrain checkpoint in %s; the descriptor starts from random weights",
+                src)
+    return state

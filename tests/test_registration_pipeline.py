@@ -1,0 +1,254 @@
+"""featnet_jax.pipeline (register two clouds end to end) in-process, with what it uses: cloud
+loading and feature files (featnet_jax.io), the example dataset behind the registry, and the
+command line's imports (no simulator unless --demo)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from _cli import EXAMPLE, REPO, random_variables
+from _street import street_pair
+
+from featnet_jax import pipeline
+from featnet_jax.acceptance import ACCEPT_STATISTIC, ACCEPT_THRESHOLD, Evidence, rejection_reason
+from featnet_jax.config import RansacConfig
+from featnet_jax.datasets import DATASETS, ExampleDataset, get_dataset
+from featnet_jax.errors import DatasetError, PointCloudError
+from featnet_jax.geometry import rre_deg, rte
+from featnet_jax.features import Features
+from featnet_jax.io import features_array, load_cloud, save_features
+from featnet_jax.registration import RegistrationResult
+
+SHIFT = np.array([4.0, -3.0, 0.5], np.float32)
+RANSAC = RansacConfig(max_iterations=1000)
+#: the clouds as given (no VoxelGrid): keypoints are points of the input, shifts stay exact
+AS_GIVEN = pipeline.Preparation(voxel_size=0.0)
+#: Points of the test clouds, and of their downsampled copies: both pad to 2,048 points, so
+#: that one compiled program serves every test
+POINTS, DOWNSAMPLED = 2000, 1990
+
+
+@pytest.fixture(scope="module")
+def model():
+    variables, config = random_variables()
+    return variables, config.replace(max_keypoints=64)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    """A 2,000-point street cloud and its copy shifted by SHIFT: without rotation every cluster
+    is the same, so registration must recover the shift."""
+    c, _, _ = street_pair(3)
+    src = np.ascontiguousarray(c[np.linalg.norm(c, axis=1) < 12.0][:POINTS])
+    assert len(src) == POINTS
+    return src, src + SHIFT
+
+
+def test_register_recovers_a_shift_with_icp(model, pair):
+    variables, config = model
+    src, tgt = pair
+    r = pipeline.register(src, tgt, variables, config, RANSAC, seed=0, icp=True,
+                          preparation=AS_GIVEN)
+    assert r.success and r.failure is None and r.icp is not None
+    np.testing.assert_allclose(r.transform[:3, 3], SHIFT, atol=0.05)
+    np.testing.assert_allclose(r.transform[:3, :3], np.eye(3), atol=0.01)
+    assert r.transform.dtype == np.float64
+    if r.icp.kept:
+        np.testing.assert_array_equal(r.icp.icp.transform, r.transform)
+    assert r.icp.icp.fitness >= r.icp.ransac.fitness or not r.icp.kept
+    assert r.keypoints_src <= 64 and r.num_matches == r.keypoints_src
+    assert len(r.matches.src) == len(r.matches.tgt) == len(r.matches.inliers) == r.num_matches
+    assert r.num_inliers >= 3 and r.matches.inliers.sum() >= 3
+    d = r.to_dict()
+    assert list(d) == ["success", "failure_reason", "transform", "keypoints_src",
+                       "keypoints_tgt", "putative_matches", "num_inliers", "inlier_ratio",
+                       "ransac_iterations", "ransac_hit_cap", "ransac_threshold", "preparation",
+                       "config", "ransac", "icp", "timing_s"]
+    assert set(d["timing_s"]) == {"prepare", "features_src", "features_tgt", "ransac", "icp"}
+    assert d["ransac"]["transform"] == r.transform_ransac.tolist()
+    assert set(d["ransac"]) == {"transform", "fitness", "inlier_rmse"}
+    assert set(d["icp"]) == {"transform", "fitness", "inlier_rmse", "kept", "reason"}
+    json.dumps(d)                                          # JSON-able as it is
+
+
+def test_register_downsamples_with_its_seed(model, pair):
+    """num_points: both clouds downsampled by one generator of ``seed``, source first."""
+    variables, config = model
+    src, tgt = pair
+    r = pipeline.register(src, tgt, variables, config, RANSAC, seed=7,
+                          preparation=pipeline.Preparation(voxel_size=0, num_points=DOWNSAMPLED))
+    rng = np.random.default_rng(7)
+    np.testing.assert_array_equal(r.points_src, src[rng.permutation(len(src))[:DOWNSAMPLED]])
+    np.testing.assert_array_equal(r.points_tgt, tgt[rng.permutation(len(tgt))[:DOWNSAMPLED]])
+    assert dict(r.src.steps) == {"input": POINTS, "random_subset": DOWNSAMPLED}
+    assert "icp" not in r.to_dict() and r.icp is None
+    np.testing.assert_array_equal(r.transform, r.transform_ransac)
+
+
+def test_prepare_steps_and_as_given():
+    pts = np.random.default_rng(0).uniform(-20, 20, (3000, 3)).astype(np.float32)
+    c = pipeline.prepare(pts, np.random.default_rng(0), AS_GIVEN)
+    np.testing.assert_array_equal(c.points, pts)           # no step: the cloud as given
+    assert c.steps == (("input", 3000),) and not c.origin.any()
+    c = pipeline.prepare(pts, np.random.default_rng(0),
+                         pipeline.Preparation(max_range=15.0, voxel_size=2.0, num_points=500))
+    names = [k for k, _ in c.steps]
+    assert names == ["input", "range_crop", "voxel_grid", "random_subset"]
+    counts = dict(c.steps)
+    assert counts["range_crop"] == int(np.sum(np.linalg.norm(pts, axis=1) <= 15.0))
+    assert counts["random_subset"] == 500 == len(c.points) < counts["voxel_grid"]
+    assert np.linalg.norm(c.points, axis=1).max() <= 15.0 + 1e-4
+    with pytest.raises(PointCloudError, match="--max_range"):
+        pipeline.prepare(pts + 100, np.random.default_rng(0), pipeline.Preparation(max_range=1))
+    with pytest.raises(PointCloudError, match="must be >= 0"):
+        pipeline.Preparation(voxel_size=-1)
+
+
+def test_voxel_grid_is_the_mean_per_voxel():
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-3, 3, (5000, 3))
+    v = pipeline.voxel_grid(pts, 0.7)
+    keys = {}
+    for p in pts:
+        keys.setdefault(tuple(np.floor(p / 0.7).astype(int)), []).append(p)
+    expect = np.array([np.mean(keys[k], axis=0) for k in sorted(keys)])
+    np.testing.assert_allclose(v, expect, atol=1e-12)
+
+
+def test_origin_is_rounded_bbox_centre():
+    pts = np.array([[1e6 + 3.0, -4e5, 10.0], [1e6 + 40.0, -4e5 + 7.0, 12.0]])
+    np.testing.assert_array_equal(pipeline.cloud_origin(pts), [1e6, -4e5, 0.0])
+    assert not pipeline.cloud_origin(pts - pts.mean(0)).any()
+    T = np.eye(4)
+    T[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    o_s, o_t = np.array([1e6, 0.0, 0.0]), np.array([2e6, 5e5, 0.0])
+    G = pipeline.from_local(T, o_s, o_t)
+    x = np.array([0.5, -0.25, 2.0])
+    np.testing.assert_allclose(G[:3, :3] @ (x + o_s) + G[:3, 3],
+                               T[:3, :3] @ x + T[:3, 3] + o_t, atol=1e-9)
+    np.testing.assert_allclose(pipeline.to_local(G, o_s, o_t), T, atol=1e-9)
+
+
+@pytest.mark.parametrize("icp", [False, True])
+def test_georeferenced_offset_gives_the_same_transform(model, pair, icp):
+    """1e6 m added to x (and 2e5 to y) of both clouds, float64: mapped back to the unshifted
+    frame, the transform equals the one without the offset (mm, 0.01 deg), RANSAC and ICP."""
+    variables, config = model
+    src, tgt = pair
+    offset = np.array([1e6, 2e5, 0.0])
+    r0 = pipeline.register(src.astype(np.float64), tgt.astype(np.float64), variables, config,
+                           RANSAC, icp=icp)
+    r1 = pipeline.register(src + offset, tgt + offset, variables, config, RANSAC, icp=icp)
+    assert r0.success and r1.success
+    np.testing.assert_array_equal(r1.src.origin, offset)
+    S = np.eye(4)
+    S[:3, 3] = offset
+    back = np.linalg.inv(S) @ r1.transform @ S
+    assert rte(back, r0.transform) < 3e-3 and rre_deg(back, r0.transform) < 0.01
+    np.testing.assert_allclose(r0.transform[:3, 3], SHIFT, atol=0.1)
+
+
+def test_icp_that_wanders_off_is_rejected(model, pair, monkeypatch):
+    """An ICP result with better fitness that moved 3 m from RANSAC's estimate is not kept;
+    one with worse fitness neither; a small, better refinement is."""
+    variables, config = model
+    src, tgt = pair
+
+    def wandering(s, t, T_init, max_distance=1.0, normal_radius=1.0):
+        T = np.array(T_init, np.float64)
+        T[0, 3] += 3.0
+        return pipeline.IcpResult(T, 1.0, 0.01)
+
+    monkeypatch.setattr(pipeline, "icp_refine", wandering)
+    r = pipeline.register(src, tgt, variables, config, RANSAC, icp=True, preparation=AS_GIVEN)
+    assert r.success and not r.icp.kept and "moved" in r.icp.reason
+    np.testing.assert_array_equal(r.transform, r.transform_ransac)
+    assert r.to_dict()["icp"]["kept"] is False
+
+    T0 = np.eye(4)
+    ransac = pipeline.IcpResult(T0, 0.8, 0.2)
+    worse = pipeline.icp_decision(ransac, pipeline.IcpResult(T0, 0.7, 0.1))
+    assert not worse.kept and "below RANSAC's" in worse.reason
+    T1 = T0.copy()
+    T1[:3, 3] = [0.1, 0.0, 0.0]
+    assert pipeline.icp_decision(ransac, pipeline.IcpResult(T1, 0.9, 0.1)).kept
+
+
+def test_untrusted_evidence_is_a_failure():
+    """Few inliers at the iteration cap (as two clouds of different places give): rejected by
+    the calibrated rule, with the evidence in the message."""
+    ev = Evidence(6, 1024, 10_000, 10_000)
+    assert ev.hit_cap and ev.inlier_ratio == 6 / 1024
+    msg = rejection_reason(ev)
+    assert msg.startswith("registration not trusted: 6 RANSAC inliers among 1024 matches")
+    assert ACCEPT_STATISTIC in msg and "at the iteration cap" in msg
+    strong = Evidence(300, 1024, 200, 10_000)
+    assert rejection_reason(strong) is None
+    assert strong.statistic(ACCEPT_STATISTIC) >= ACCEPT_THRESHOLD > ev.statistic(ACCEPT_STATISTIC)
+
+
+def _features(num_valid: int) -> Features:
+    m = np.arange(8) < num_valid
+    return Features(np.zeros((8, 3), np.float32), np.zeros((8, 4), np.float32),
+                    np.zeros(8, np.float32), np.zeros(8, np.float32), m, np.int32(num_valid))
+
+
+def _result(success: bool, inliers: int = 2, matches: int = 8) -> RegistrationResult:
+    return RegistrationResult(np.eye(4, dtype=np.float32), np.int32(inliers), np.int32(10),
+                              np.bool_(success), np.int32(matches), np.arange(8),
+                              np.zeros(8, int))
+
+
+def test_registration_failure_messages():
+    strong = _result(True, 900, 1000)
+    assert pipeline.registration_failure(_features(8), _features(8), strong) is None
+    msg = pipeline.registration_failure(_features(8), _features(8), _result(True, 4, 1000))
+    assert msg.startswith("registration not trusted: 4 RANSAC inliers among 1000 matches")
+    msg = pipeline.registration_failure(_features(2), _features(8), _result(True))
+    assert msg.startswith("too few keypoints (source 2, target 8")
+    msg = pipeline.registration_failure(_features(8), _features(8), _result(False))
+    assert msg.startswith("RANSAC found no model (2 inliers among 8 matches)")
+
+
+def test_load_cloud_and_feature_files(tmp_path, pair):
+    src, _ = pair
+    path = tmp_path / "a.bin"
+    np.c_[src, np.zeros_like(src)].astype(np.float32).tofile(path)
+    pts = load_cloud(path, min_points=64)
+    assert pts.dtype == np.float32 and pts.flags.c_contiguous
+    np.testing.assert_array_equal(pts, src)
+    f = _features(3)._replace(keypoints=np.arange(24, dtype=np.float32).reshape(8, 3))
+    rows = features_array(f)
+    assert rows.shape == (3, 7) and rows.dtype == np.float32
+    np.testing.assert_array_equal(rows[:, :3], f.keypoints[:3])
+    paths = save_features(tmp_path / "feat", [f, f], ["x/scan.bin", "y/scan.ply"])
+    assert [p.split("/")[-1] for p in paths] == ["scan_0.bin", "scan_1.bin"]    # stems clash
+    np.testing.assert_array_equal(np.fromfile(paths[1], np.float32).reshape(-1, 7), rows)
+
+
+def test_example_dataset_is_registered(tmp_path):
+    assert DATASETS["example"] is ExampleDataset
+    with pytest.raises(DatasetError, match="oxford_270.bin: missing file"):
+        get_dataset("example", tmp_path)
+    if not (EXAMPLE / "oxford_270.bin").is_file():
+        pytest.skip(f"{EXAMPLE} not present (the real Oxford example pair)")
+    ds = get_dataset("example", EXAMPLE)
+    (i1, i2, T), = ds.test_pairs()
+    assert (i1, i2) == (270, 456) and ds.load_test_cloud(i2).shape[1] == 6
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+
+
+def test_register_command_imports_no_simulator():
+    """``register`` without --demo needs no simulator: importing the command and running its
+    imports of a plain registration leaves featnet_jax.sim unimported."""
+    code = ("import sys, experiments.register, featnet_jax.pipeline\n"
+            "print(sorted(m for m in sys.modules if m.startswith('featnet_jax.sim')))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
