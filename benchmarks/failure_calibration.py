@@ -2,24 +2,30 @@
 dataset: overlapping test pairs against pairs of different places.
 
     python benchmarks/failure_calibration.py --data_dir /work/data/synth \\
-        [--non_overlapping 400] [--clouds 0] [--checkpoint WEIGHTS] [--cache_dir DIR] \\
-        [--seed 0]
+        [--non_overlapping 400] [--clouds 0] [--checkpoint WEIGHTS | --weights NAME] \\
+        [--cache_dir DIR] [--seed 0]
 
 Overlapping pairs: ``test_models/groundtruths.txt`` (registered idx2 -> idx1, as the test
 protocol). Non-overlapping pairs: random pairs of the same test clouds whose centres (the simulator's
 records ``.units/test_*.npz``, world coordinates with the worlds 10 km apart) are more than
 ``--min_distance`` (100 m) apart. Every cloud is prepared as ``register`` prepares it
-(featnet_jax.pipeline.prepare, default Preparation) and its features are computed once
+(featnet_jax.preparation.prepare, default Preparation) and its features are computed once
 (``--cache_dir`` keeps them between runs); every pair runs the default RANSAC with
 ``PRNGKey(seed)``. No extra yaw per pair: each test cloud already carries its own random yaw.
+
+Every pair also gets its chance consensus (featnet_jax.registration.registration_null: the same
+RANSAC on the same matches with the target side randomly re-paired, 3 times, keyed by the
+pair's RANSAC key), as ``register`` computes it.
 
 A registration is correct when RTE < 2 m and RRE < 5 deg (paper Sec. 5.3). For each candidate
 statistic (featnet_jax.acceptance.STATISTICS) prints the curve threshold vs false-accept rate
 (accepted non-overlapping pairs) vs true-accept rate (accepted correctly registered overlapping
-pairs), then the chosen rule: for each statistic the smallest threshold that accepts no
-non-overlapping pair when it keeps >= 99 % of the correct ones (else the smallest with a false
-accept rate <= 1 %), and of the statistics the one keeping most correct pairs (ties: the fewest
-false accepts, then the first of STATISTICS). The last line is one JSON object.
+pairs): every distinct value near the target (false accept <= 5 %, true accept >= 90 %), a
+coarse grid elsewhere. Then the chosen threshold of each statistic: the smallest that accepts no
+non-overlapping pair if it keeps >= 99 % of the correct ones, else, among the thresholds with a
+false accept rate <= 1 %, the one keeping most correct pairs (then said plainly when that is
+below 99 %). Of the statistics: those meeting both targets first, then most correct pairs kept,
+then the fewest false accepts, then the first of STATISTICS. The last line is one JSON object.
 """
 from __future__ import annotations
 
@@ -29,6 +35,7 @@ import json
 import os
 import sys
 import time
+from typing import NamedTuple
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo
 
@@ -41,14 +48,19 @@ from featnet_jax.datasets.oxford import read_groundtruths  # noqa: E402
 from featnet_jax.evaluation.metrics import SUCCESS_RRE, SUCCESS_RTE, is_success  # noqa: E402
 from featnet_jax.features import Features  # noqa: E402
 from featnet_jax.geometry import rre_deg, rte  # noqa: E402
-from featnet_jax.pipeline import (Preparation, estimate, extract_features, load_points,  # noqa
-                                  prepare)
-from featnet_jax.pretrained import load_model  # noqa: E402
+from featnet_jax.pipeline import estimate, extract_features  # noqa: E402
+from featnet_jax.preparation import Preparation, load_points, prepare  # noqa: E402
+from featnet_jax.pretrained import available_weights, load_model  # noqa: E402
+from featnet_jax.registration import registration_null  # noqa: E402
 
 #: Most false accepts (fraction of non-overlapping pairs) and fewest true accepts (fraction of
 #: correctly registered overlapping pairs) of an acceptable rule (issue 18).
 MAX_FALSE_ACCEPT = 0.01
 MIN_TRUE_ACCEPT = 0.99
+#: The printed curve lists every distinct threshold in this region (near the targets).
+NEAR_FALSE_ACCEPT, NEAR_TRUE_ACCEPT = 0.05, 0.90
+#: Rows of the coarse curve outside that region.
+COARSE_ROWS = 12
 
 
 def cloud_centres(data_dir: str) -> dict[int, np.ndarray]:
@@ -78,24 +90,60 @@ def features_of(idx: int, args, variables, config) -> Features:
     return f
 
 
-def choose(values_pos: np.ndarray, values_neg: np.ndarray) -> tuple[float, float, float]:
-    """``(threshold, false accept, true accept)`` of one statistic (see the module docstring);
-    threshold None when no threshold meets both bounds."""
-    cands = np.unique(np.concatenate([values_pos, values_neg, [np.inf]]))
-    rows = [(t, float(np.mean(values_neg >= t)), float(np.mean(values_pos >= t))) for t in cands]
-    for bound in (0.0, MAX_FALSE_ACCEPT):
-        for t, far, tar in rows:
-            if far <= bound:
-                if tar >= MIN_TRUE_ACCEPT:
-                    return t, far, tar
-                break
-    return None, float("nan"), float("nan")
+class Point(NamedTuple):
+    """One threshold of a statistic's curve: accept when ``statistic >= threshold``."""
+
+    threshold: float
+    false_accept: float
+    true_accept: float
+    false_accepted: int
+    true_accepted: int
+
+
+def curve(values_pos: np.ndarray, values_neg: np.ndarray) -> list[Point]:
+    """Every distinct value of the correct (``values_pos``) and non-overlapping (``values_neg``)
+    pairs as a threshold, ascending, and one above them all (accepts nothing)."""
+    cands = np.unique(np.concatenate([values_pos, values_neg]))
+    cands = np.append(cands, cands[-1] + 1.0)
+    return [Point(float(t), float(np.mean(values_neg >= t)), float(np.mean(values_pos >= t)),
+                  int(np.sum(values_neg >= t)), int(np.sum(values_pos >= t))) for t in cands]
+
+
+def choose(points: list[Point]) -> Point:
+    """The chosen threshold of one statistic's curve (see the module docstring): the smallest
+    with no false accept if it keeps >= MIN_TRUE_ACCEPT, else the one with the highest true
+    accept among those with false accept <= MAX_FALSE_ACCEPT (ties: fewer false accepts, then
+    the smaller threshold). Always a point: the last one accepts nothing."""
+    zero = [p for p in points if p.false_accept == 0.0]
+    if zero[0].true_accept >= MIN_TRUE_ACCEPT:
+        return zero[0]
+    ok = [p for p in points if p.false_accept <= MAX_FALSE_ACCEPT]
+    return max(ok, key=lambda p: (p.true_accept, -p.false_accept, -p.threshold))
+
+
+def meets(p: Point) -> bool:
+    """Both targets of issue 18 hold at ``p``."""
+    return p.false_accept <= MAX_FALSE_ACCEPT and p.true_accept >= MIN_TRUE_ACCEPT
+
+
+def print_curve(points: list[Point], values_wrong: np.ndarray) -> None:
+    """The curve: every point near the targets, a coarse grid elsewhere."""
+    step = max(1, len(points) // COARSE_ROWS)
+    print(f"  {'threshold':>10} {'false accept':>16} {'true accept':>16} {'wrong kept':>10}")
+    for k, p in enumerate(points):
+        near = p.false_accept <= NEAR_FALSE_ACCEPT and p.true_accept >= NEAR_TRUE_ACCEPT
+        if near or k % step == 0 or k == len(points) - 1:
+            print(f"  {p.threshold:10.4g} {p.false_accept:7.2%} ({p.false_accepted:3d}) "
+                  f"{p.true_accept:7.2%} ({p.true_accepted:3d}) "
+                  f"{int(np.sum(values_wrong >= p.threshold)):10d}{'' if near else '  ...'}")
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data_dir", required=True, help="synthetic dataset (make_synthetic)")
     ap.add_argument("--checkpoint", default=None, help="weights (default: the shipped ones)")
+    ap.add_argument("--weights", default=None, help="shipped weights by name, instead of "
+                    "--checkpoint: " + ", ".join(available_weights()))
     ap.add_argument("--non_overlapping", type=int, default=400, help="pairs of different places")
     ap.add_argument("--min_distance", type=float, default=100.0,
                     help="centres farther apart than this (m) do not overlap")
@@ -105,7 +153,7 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
 
-    variables, config, wname = load_model(args.checkpoint)
+    variables, config, wname = load_model(args.checkpoint, args.weights)
     rcfg = RansacConfig()
     gts = read_groundtruths(os.path.join(args.data_dir, "test_models", "groundtruths.txt"))
     if args.clouds:
@@ -129,10 +177,16 @@ def main(argv=None) -> None:
                   flush=True)
     t_feat = time.perf_counter() - t0
 
+    t_null = [0.0]
+
     def evidence(src, tgt):
-        r = estimate(feats[src], feats[tgt], rcfg, jax.random.PRNGKey(args.seed))
+        key = jax.random.PRNGKey(args.seed)
+        r = estimate(feats[src], feats[tgt], rcfg, key)
+        t = time.perf_counter()
+        null = int(registration_null(feats[src], feats[tgt], r, key, rcfg))
+        t_null[0] += time.perf_counter() - t
         return r, Evidence(int(r.num_inliers), int(r.num_matches), int(r.iterations),
-                           rcfg.max_iterations)
+                           rcfg.max_iterations, null)
 
     t0 = time.perf_counter()
     pos, correct = [], []
@@ -147,35 +201,38 @@ def main(argv=None) -> None:
     print(f"weights: {wname}; {len(pos)} overlapping pairs ({int(correct.sum())} registered "
           f"correctly: RTE < {SUCCESS_RTE:g} m, RRE < {SUCCESS_RRE:g} deg), {len(negs)} "
           f"non-overlapping pairs (centres > {args.min_distance:g} m apart); features "
-          f"{t_feat:.0f} s, RANSAC {t_ransac:.0f} s")
+          f"{t_feat:.0f} s, RANSAC {t_ransac - t_null[0]:.0f} s, chance consensus {t_null[0]:.0f} s "
+          f"({1e3 * t_null[0] / (len(pos) + len(negs)):.0f} ms per pair, JIT included)")
     figures = {"overlapping": len(pos), "correct": int(correct.sum()),
                "non_overlapping": len(negs), "statistics": {}}
-    best = None
+    chosen = {}
     for name in STATISTICS:
         vp = np.array([e.statistic(name) for e, c in zip(pos, correct) if c])
         vw = np.array([e.statistic(name) for e, c in zip(pos, correct) if not c])
         vn = np.array([e.statistic(name) for e in negs])
         print(f"\n{name}: correct pairs min {vp.min():.4g} median {np.median(vp):.4g}; "
               f"non-overlapping max {vn.max():.4g} median {np.median(vn):.4g}")
-        print(f"  {'threshold':>10} {'false accept':>16} {'true accept':>16} {'wrong kept':>10}")
-        for t in np.unique(np.concatenate([vp, vn]))[:: max(1, len(np.unique(
-                np.concatenate([vp, vn]))) // 25)]:
-            print(f"  {t:10.4g} {np.mean(vn >= t):7.2%} ({int(np.sum(vn >= t)):3d}) "
-                  f"{np.mean(vp >= t):7.2%} ({int(np.sum(vp >= t)):3d}) "
-                  f"{int(np.sum(vw >= t)):10d}")
-        t, far, tar = choose(vp, vn)
-        figures["statistics"][name] = {
-            "threshold": t, "false_accept": far, "true_accept": tar,
-            "false_accepted": None if t is None else int(np.sum(vn >= t)),
-            "true_accepted": None if t is None else int(np.sum(vp >= t)),
-            "correct_min": float(vp.min()), "non_overlapping_max": float(vn.max())}
-        print(f"  chosen: {name} >= {t}: false accept {far:.2%}, true accept {tar:.2%}")
-        if t is not None and (best is None or (tar, -far) > (
-                figures["statistics"][best]["true_accept"],
-                -figures["statistics"][best]["false_accept"])):
-            best = name
+        points = curve(vp, vn)
+        print_curve(points, vw)
+        p = chosen[name] = choose(points)
+        figures["statistics"][name] = {**p._asdict(), "meets_targets": meets(p),
+                                       "wrong_kept": int(np.sum(vw >= p.threshold)),
+                                       "correct_min": float(vp.min()),
+                                       "non_overlapping_max": float(vn.max())}
+        print(f"  chosen: {name} >= {p.threshold:.4g}: false accept {p.false_accept:.2%} "
+              f"({p.false_accepted}/{len(vn)}), true accept {p.true_accept:.2%} "
+              f"({p.true_accepted}/{len(vp)})" + ("" if meets(p) else
+              f"; the true accept target ({MIN_TRUE_ACCEPT:.0%}) is NOT met"))
+    best = max(STATISTICS, key=lambda n: (meets(chosen[n]), chosen[n].true_accept,
+                                          -chosen[n].false_accept, -STATISTICS.index(n)))
+    p = chosen[best]
     figures["chosen"] = best
-    print(f"\nchosen rule: {best} >= {figures['statistics'][best]['threshold'] if best else None}")
+    print(f"\nchosen rule: {best} >= {p.threshold:.4g}: false accept {p.false_accept:.2%} "
+          f"({p.false_accepted}/{len(negs)}), true accept {p.true_accept:.2%} "
+          f"({p.true_accepted}/{int(correct.sum())}); " + (
+              "both targets met" if meets(p) else
+              f"the targets (false accept <= {MAX_FALSE_ACCEPT:.0%}, true accept >= "
+              f"{MIN_TRUE_ACCEPT:.0%}) are NOT both met: this is the best trade-off"))
     print(json.dumps(figures))
 
 

@@ -1,5 +1,5 @@
 """Benchmark: ``register``'s stages on raw Lidar scans of ~16k, ~70k and ~130k points, with the
-default preparation (VoxelGrid 0.2 m, at most 16,384 points; featnet_jax.pipeline).
+default preparation (VoxelGrid 0.2 m, at most 16,384 points; featnet_jax.preparation).
 
     python benchmarks/raw_clouds.py [--data_dir DATA] [--frames 0,3] [--seed 0]
 
@@ -25,7 +25,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import numpy as np  # noqa: E402
 
 import _common  # noqa: E402
-from featnet_jax.pipeline import load_points, register  # noqa: E402
+from featnet_jax.pipeline import register  # noqa: E402
+from featnet_jax.preparation import load_points  # noqa: E402
 from featnet_jax.pretrained import load_model  # noqa: E402
 
 #: Raw point counts of the three clouds (the largest: the whole scan when it has fewer).

@@ -52,4 +52,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.eval_every_steps = 100
     c.eval_num_pairs = 1000
     c.log_every_steps = 10
+    # Pinned to the conventions of the code that started these runs (commit dfc0fee), so that
+    # the runs resume and compare like with like: the augmentation order before Rotate1D came
+    # first, anchors never their own positive, validation on a random 1,000 of all 5,000 pairs.
+    c.augment_order = "rigid_then_jitter"
+    c.anchor_as_positive = False
+    c.val_skip_pairs = 0
     return c

@@ -11,7 +11,7 @@ from typing import Callable
 
 from absl import app, flags
 
-from featnet_jax import allocator, xla_options
+from featnet_jax import allocator, pretrained, xla_options
 from featnet_jax.errors import UserError
 
 flags.DEFINE_string(
@@ -133,7 +133,12 @@ def define_model_flags() -> None:
     """The weights and inference flags shared by register, evaluate, extract and visualize
     (``None`` keeps the value of the weights' config; config.inference_config applies them)."""
     flags.DEFINE_string("checkpoint", None, "Weights: a .msgpack file / weights folder, or a "
-                        "training workdir (Orbax checkpoints). Default: the shipped weights.")
+                        "training workdir (Orbax checkpoints). Default: the shipped weights "
+                        "(--weights).")
+    shipped = ", ".join(pretrained.available_weights()) or "none"
+    flags.DEFINE_string("weights", None, "Shipped weights by name (featnet_jax/weights/"
+                        f"NAME.msgpack), instead of --checkpoint; shipped: {shipped}. Default: "
+                        f"'{pretrained.DEFAULT_NAME}'.")
     flags.DEFINE_float("nms_radius", None, "Non-maximum suppression radius r_nms, metres "
                        "(default from the weights' config: 0.5).")
     flags.DEFINE_float("beta", None, "Drop keypoints with attention < beta * max attention "

@@ -1,10 +1,10 @@
-"""The preparation flags shared by register, extract and visualize (featnet_jax.pipeline's
-:class:`~featnet_jax.pipeline.Preparation`: range crop, VoxelGrid, random subset)."""
+"""The preparation flags shared by register, extract and visualize
+(:class:`featnet_jax.preparation.Preparation`: range crop, VoxelGrid, random subset)."""
 from __future__ import annotations
 
 from absl import flags
 
-from featnet_jax.pipeline import MAX_POINTS, VOXEL_SIZE, Preparation, PreparedCloud
+from featnet_jax.preparation import MAX_POINTS, VOXEL_SIZE, Preparation, PreparedCloud
 
 
 def define_preparation_flags() -> None:

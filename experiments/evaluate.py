@@ -99,7 +99,7 @@ def main(argv):
 
     if FLAGS.task == "descriptors":
         methods = _methods(["ours", "fpfh"])
-        variables, config, wname = (load_model(FLAGS.checkpoint) if "ours" in methods
+        variables, config, wname = (load_model(FLAGS.checkpoint, FLAGS.weights) if "ours" in methods
                                     else (None, FeatNetConfig(), None))
         res = protocol.evaluate_descriptors(dataset, variables, config, methods,
                                             FLAGS.max_pairs, FLAGS.progress)
@@ -113,7 +113,7 @@ def main(argv):
     if trials < 1:
         raise UserError("--trials must be >= 1")
     if any(m in NEEDS_MODEL for m in methods):
-        variables, config, wname = load_model(FLAGS.checkpoint)
+        variables, config, wname = load_model(FLAGS.checkpoint, FLAGS.weights)
     else:
         variables, config, wname = None, FeatNetConfig(), None
     config = inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,

@@ -5,7 +5,7 @@ its descriptor), in the cloud's own frame. Clouds are spread round-robin over al
 ``jax.devices()`` (dispatched asynchronously, one cloud per device at a time).
 
 Each cloud is prepared as register prepares it (VoxelGrid 0.2 m, at most 16,384 points;
-featnet_jax.pipeline.prepare); the keypoints are written in the cloud file's own frame.
+featnet_jax.preparation.prepare); the keypoints are written in the cloud file's own frame.
 
 Examples:
 
@@ -34,14 +34,15 @@ from featnet_jax.datasets import GenericDataset
 from featnet_jax.errors import UserError
 from featnet_jax.inference import detect_and_describe
 from featnet_jax.io import features_array, write_bin
-from featnet_jax.pipeline import Preparation, load_points, prepare
+from featnet_jax.preparation import Preparation, load_points, prepare
 from featnet_jax.pretrained import load_model
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("data_dir", None, "Folder of point clouds (.bin .npy .ply .pcd .csv .xyz "
                     ".txt; not recursive).")
 flags.DEFINE_string("output_dir", None, "Folder for the feature files.")
-flags.DEFINE_integer("cols", None, "Columns of float32 .bin files (3, 4 or 6; default 6).")
+flags.DEFINE_integer("cols", None, "Columns of float32 .bin files (3, 4 or 6; default: "
+                     "inferred per file from its size and data).")
 define_model_flags()
 define_preparation_flags()
 flags.DEFINE_integer("seed", 0, "Seed of the random subsets.")
@@ -97,7 +98,7 @@ def main(argv):
     if not FLAGS.data_dir or not FLAGS.output_dir:
         raise UserError("pass --data_dir (folder of clouds) and --output_dir")
     paths = list_clouds(FLAGS.data_dir)
-    variables, config, wname = load_model(FLAGS.checkpoint)
+    variables, config, wname = load_model(FLAGS.checkpoint, FLAGS.weights)
     config = inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
                               FLAGS.matmul_dtype)
     os.makedirs(FLAGS.output_dir, exist_ok=True)

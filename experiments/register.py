@@ -54,13 +54,17 @@ from featnet_jax.errors import UserError
 from featnet_jax.evaluation.metrics import SUCCESS_RRE, SUCCESS_RTE, is_success, json_safe
 from featnet_jax.geometry import rre_deg, rte
 from featnet_jax.io import save_features
-from featnet_jax.pipeline import load_points, register
+from featnet_jax.pipeline import register
+from featnet_jax.preparation import load_points
 from featnet_jax.pretrained import load_model
+from featnet_jax.refinement import ICP_MAX_DISTANCE
+from featnet_jax.registration import NULL_PERMUTATIONS
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("src", None, "Source point cloud (mapped into the target's frame).")
 flags.DEFINE_string("tgt", None, "Target point cloud.")
-flags.DEFINE_integer("cols", None, "Columns of a float32 .bin file (3, 4 or 6; default 6).")
+flags.DEFINE_integer("cols", None, "Columns of a float32 .bin file (3, 4 or 6; default: "
+                     "inferred from its size and data).")
 define_model_flags()
 flags.DEFINE_float("ransac_threshold", 1.0, "RANSAC inlier threshold, metres.")
 flags.DEFINE_integer("ransac_max_iterations", 10_000, "RANSAC iteration cap.")
@@ -70,7 +74,7 @@ flags.DEFINE_string("output", None, "Write the result as JSON to this file.")
 flags.DEFINE_string("save_features", None, "Write each cloud's keypoints and descriptors to this "
                     "folder as float32 .bin rows 'x y z f_1 .. f_d'.")
 flags.DEFINE_bool("icp", False, "Refine with Open3D point-to-plane ICP.")
-flags.DEFINE_float("icp_distance", 1.0, "ICP max correspondence distance, metres.")
+flags.DEFINE_float("icp_distance", ICP_MAX_DISTANCE, "ICP max correspondence distance, metres.")
 flags.DEFINE_string("viz", None, "Draw both clouds aligned (top and side view) with inlier and "
                     "outlier matches into this image (.png).")
 flags.DEFINE_bool("demo", False, "Register a built-in synthetic pair and print the error "
@@ -102,7 +106,7 @@ def main(argv):
     preparation = preparation_from_flags()
 
     t0 = time.perf_counter()
-    variables, config, weights_name = load_model(FLAGS.checkpoint)
+    variables, config, weights_name = load_model(FLAGS.checkpoint, FLAGS.weights)
     config = inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
                               FLAGS.matmul_dtype)
     rcfg = ransac_config(FLAGS.ransac_threshold, FLAGS.ransac_max_iterations)
@@ -112,14 +116,18 @@ def main(argv):
     if FLAGS.demo:
         # lazy: the simulator (world building, Open3D ray casting) is imported only for --demo
         from featnet_jax.sim import demo
+        t0 = time.perf_counter()
         src, tgt, T_gt = demo.demo_pair(FLAGS.seed)
+        t_pair = {"demo_pair": time.perf_counter() - t0}   # the simulator's work, a stage
         src_name = f"demo source ({demo.DESCRIPTION})"
         tgt_name = f"demo target ({demo.DESCRIPTION})"
         if FLAGS.save_pair:
             _save_pair(Path(FLAGS.save_pair), src, tgt, T_gt)
     else:
+        t0 = time.perf_counter()
         src = load_points(FLAGS.src, FLAGS.cols, config.min_points)
         tgt = load_points(FLAGS.tgt, FLAGS.cols, config.min_points)
+        t_pair = {"read_clouds": time.perf_counter() - t0}
         src_name, tgt_name = FLAGS.src, FLAGS.tgt
 
     result = register(src, tgt, variables, config, rcfg, seed=FLAGS.seed, icp=FLAGS.icp,
@@ -127,6 +135,7 @@ def main(argv):
     res = result.to_dict()
     res["weights"] = weights_name
     res["timing_s"]["load_weights"] = t_load
+    res["timing_s"].update(t_pair)
     res["src"], res["tgt"] = src_name, tgt_name
     if T_gt is not None:
         res["ground_truth"] = T_gt.tolist()
@@ -194,6 +203,9 @@ def _print_summary(res, result, preparation) -> None:
           f"{res['ransac_iterations']} iterations"
           f"{' (the cap)' if res['ransac_hit_cap'] else ''} ({t['ransac']:.2f} s, threshold "
           f"{res['ransac_threshold']} m)")
+    print(f"  chance consensus (the same RANSAC on the matches randomly re-paired, "
+          f"{NULL_PERMUTATIONS} times): {res['null_inliers']} inliers ({t['null']:.2f} s); "
+          f"inlier excess {res['inlier_excess']}")
     if "icp" in res:
         r, i = res["ransac"], res["icp"]
         print(f"  ICP (point-to-plane, {t['icp']:.2f} s): fitness RANSAC {r['fitness']:.3f} "
@@ -207,7 +219,9 @@ def _print_summary(res, result, preparation) -> None:
         print(f"  error vs ground truth: RTE {res['rte_m']:.3f} m, RRE {res['rre_deg']:.3f} deg "
               f"({'success' if ok else 'FAILED'}: RTE < {SUCCESS_RTE:g} m and RRE < "
               f"{SUCCESS_RRE:g} deg)")
-    print(f"  total {sum(t.values()):.2f} s (weights {t['load_weights']:.2f} s)")
+    pair = (f", demo pair {t['demo_pair']:.2f} s" if "demo_pair" in t
+            else f", reading {t['read_clouds']:.2f} s")
+    print(f"  total {sum(t.values()):.2f} s (weights {t['load_weights']:.2f} s{pair})")
 
 
 if __name__ == "__main__":

@@ -22,10 +22,16 @@ import ast
 import logging
 import sys
 
+import jax
+import ml_collections
 from absl import flags
+from absl import logging as absl_logging
 from ml_collections import config_flags
 
+import configs
 from experiments._cli import run_main
+from featnet_jax.errors import UserError
+from featnet_jax.train_loop import train_and_evaluate
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("dataset", None, "config to use: oxford, kitti, synthetic or tiny "
@@ -44,9 +50,8 @@ flags.DEFINE_integer("num_processes", None, "multi-host: number of processes")
 flags.DEFINE_integer("process_id", None, "multi-host: index of this process")
 
 
-def apply_override(config, assignment: str) -> None:
+def apply_override(config: ml_collections.ConfigDict, assignment: str) -> None:
     """``config.a.b = value`` from ``"a.b=value"`` (value parsed as a Python literal, else str)."""
-    from featnet_jax.errors import UserError
     if "=" not in assignment:
         raise UserError(f"--set {assignment!r}: expected FIELD=VALUE")
     name, text = assignment.split("=", 1)
@@ -76,10 +81,8 @@ def apply_override(config, assignment: str) -> None:
     node[leaf] = value
 
 
-def resolve_config():
+def resolve_config() -> ml_collections.ConfigDict:
     """The config from --config or --dataset, with --data_dir and --set applied."""
-    import configs
-    from featnet_jax.errors import UserError
     if FLAGS.config is not None:
         config = FLAGS.config
     elif FLAGS.dataset:
@@ -96,18 +99,14 @@ def resolve_config():
 
 def main(argv: list[str]) -> int:
     if len(argv) > 1:
-        from featnet_jax.errors import UserError
         raise UserError(f"unexpected arguments: {' '.join(argv[1:])}")
-    from absl import logging as absl_logging
     absl_logging.set_verbosity(absl_logging.WARNING)          # Orbax's INFO lines are noise
     logging.getLogger("featnet_jax").setLevel(logging.INFO)   # ours stay
-    import jax
     if FLAGS.coordinator_address or FLAGS.num_processes:
         jax.distributed.initialize(coordinator_address=FLAGS.coordinator_address,
                                    num_processes=FLAGS.num_processes,
                                    process_id=FLAGS.process_id)
     config = resolve_config()
-    from featnet_jax.train_loop import train_and_evaluate
     summary = train_and_evaluate(config, FLAGS.workdir, phase=FLAGS.phase,
                                  stop_at_step=FLAGS.stop_at_step, progress=FLAGS.progress)
     if jax.process_index() == 0:

@@ -2,7 +2,7 @@
 (paper Fig. 5: brighter = higher attention; keypoints in red over a height map).
 
 The cloud is prepared as register prepares it (VoxelGrid 0.2 m, at most 16,384 points;
-featnet_jax.pipeline.prepare) and drawn in its local frame.
+featnet_jax.preparation.prepare) and drawn in its local frame.
 
 Examples:
 
@@ -26,13 +26,15 @@ from featnet_jax.config import inference_config
 from featnet_jax.errors import UserError
 from featnet_jax.evaluation.plots import plot_attention
 from featnet_jax.features import valid_rows
-from featnet_jax.pipeline import extract_features, load_points, point_attention, prepare
+from featnet_jax.pipeline import extract_features, point_attention
+from featnet_jax.preparation import load_points, prepare
 from featnet_jax.pretrained import load_model
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("cloud", None, "Point cloud file (.bin .npy .ply .pcd .csv .xyz .txt).")
 flags.DEFINE_string("out", "attention.png", "Output image.")
-flags.DEFINE_integer("cols", None, "Columns of a float32 .bin file (3, 4 or 6; default 6).")
+flags.DEFINE_integer("cols", None, "Columns of a float32 .bin file (3, 4 or 6; default: "
+                     "inferred from its size and data).")
 define_model_flags()
 define_preparation_flags()
 flags.DEFINE_integer("seed", 0, "Seed of the random subset.")
@@ -46,7 +48,7 @@ def main(argv):
     logging.set_verbosity(logging.WARNING)   # no INFO lines of JAX backend probing
     if not FLAGS.cloud:
         raise UserError("pass --cloud (a point cloud file)")
-    variables, config, wname = load_model(FLAGS.checkpoint)
+    variables, config, wname = load_model(FLAGS.checkpoint, FLAGS.weights)
     config = inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
                               FLAGS.matmul_dtype)
     preparation = preparation_from_flags()

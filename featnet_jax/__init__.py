@@ -4,6 +4,7 @@ Weakly supervised 3D keypoint detector and descriptor for Lidar point-cloud regi
 
     import featnet_jax as fj
     variables, config = fj.load_default()          # shipped weights, no download
+    fj.available_weights()                         # their names: fj.load_named("default")
     cloud = fj.read_point_cloud("scan.bin")        # (N, 3) float64 points, metres
     feats = fj.detect_and_describe(variables, cloud.points.astype("float32"), config=config)
     result = fj.register(fj.read_point_cloud("a.bin").points,
@@ -17,14 +18,16 @@ from featnet_jax.errors import (CheckpointError, DatasetError, PointCloudError,
 from featnet_jax.features import Features
 from featnet_jax.inference import detect_and_describe
 from featnet_jax.io import clean_points, load_cloud, read_point_cloud
-from featnet_jax.pipeline import PairRegistration, Preparation, register
-from featnet_jax.pretrained import load_default, load_variables
+from featnet_jax.pipeline import PairRegistration, register
+from featnet_jax.preparation import Preparation
+from featnet_jax.pretrained import available_weights, load_default, load_named, load_variables
 from featnet_jax.registration import match_descriptors, ransac, register_features
 from featnet_jax.suppression import nms
 
 __all__ = [
     "FeatNetConfig", "RansacConfig", "UserError", "PointCloudError", "DatasetError",
     "CheckpointError", "RegistrationError", "Features", "detect_and_describe", "nms",
-    "read_point_cloud", "clean_points", "load_default", "load_variables", "match_descriptors",
+    "read_point_cloud", "clean_points", "load_default", "load_named", "available_weights",
+    "load_variables", "match_descriptors",
     "ransac", "register_features", "load_cloud", "register", "PairRegistration", "Preparation",
 ]

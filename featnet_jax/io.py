@@ -1,4 +1,4 @@
-"""Point cloud reading and writing (NumPy; no JAX).
+"""Point cloud reading and writing (NumPy arrays in and out; no JAX computation).
 
 Formats (by extension, case-insensitive):
 
@@ -312,7 +312,8 @@ def load_cloud(path: str | os.PathLike, cols: int | None = None, min_points: int
     NaN/Inf rows are dropped with a :class:`PointCloudWarning` (:func:`clean_points`).
 
     Args:
-      path: the file. cols: columns of a float32 ``.bin`` (None: 6).
+      path: the file. cols: columns of a float32 ``.bin`` (3, 4 or 6; None: inferred, as
+        :func:`read_point_cloud`).
       min_points: fewest valid points required (pass ``FeatNetConfig.min_points``).
     Returns:
       ``(N, 3)`` float32 C-contiguous points, metres.

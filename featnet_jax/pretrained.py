@@ -1,12 +1,13 @@
 """Saving and loading FeatNet weights (``{'params', 'batch_stats'}``) with their config.
 
-A weights directory holds
+A weights directory holds, for each name NAME (``default`` unless exported otherwise),
 
-* ``default.msgpack``: ``flax.serialization.to_bytes({'params': ..., 'batch_stats': ...})``;
-* ``default_config.json``: ``{"config": FeatNetConfig fields, "metadata": {...}}`` (a flat
+* ``NAME.msgpack``: ``flax.serialization.to_bytes({'params': ..., 'batch_stats': ...})``;
+* ``NAME_config.json``: ``{"config": FeatNetConfig fields, "metadata": {...}}`` (a flat
   dict of FeatNetConfig fields is accepted too).
 
-The package ships its default weights in ``featnet_jax/weights/`` (:func:`load_default`).
+The package ships its weights in ``featnet_jax/weights/``, by name: :func:`available_weights`
+lists the names present, :func:`load_named` loads one, :func:`load_default` the ``default`` one.
 :func:`load_variables` also reads the Orbax checkpoints of a training run (a workdir, its
 ``checkpoints/`` or a phase/step folder) through ``featnet_jax.checkpointing.restore_variables``.
 Problems raise :class:`featnet_jax.errors.CheckpointError` naming the path and the problem.
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -27,9 +29,26 @@ from featnet_jax.config import FeatNetConfig
 from featnet_jax.errors import CheckpointError
 from featnet_jax.model import FeatNet
 
-WEIGHTS_FILE = "default.msgpack"
-CONFIG_FILE = "default_config.json"
+#: The name of the weights that load without a name (the shipped product default).
+DEFAULT_NAME = "default"
+#: What a weights name may be: it names files, so a plain word of letters, digits, '_' and '-'.
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
+WEIGHTS_SUFFIX = ".msgpack"
+CONFIG_SUFFIX = "_config.json"
+WEIGHTS_FILE = DEFAULT_NAME + WEIGHTS_SUFFIX
+CONFIG_FILE = DEFAULT_NAME + CONFIG_SUFFIX
 DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+
+
+def weights_files(name: str) -> tuple[str, str]:
+    """``(NAME.msgpack, NAME_config.json)``: the file names of the weights called ``name``.
+
+    Raises CheckpointError when ``name`` is not a plain name (:data:`NAME_PATTERN`).
+    """
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+        raise CheckpointError(f"weights name {name!r} is not a plain name (letters, digits, "
+                              "'_' and '-', starting with a letter or digit)")
+    return name + WEIGHTS_SUFFIX, name + CONFIG_SUFFIX
 
 
 def _plain(tree: Any, leaf=np.asarray) -> Any:
@@ -41,8 +60,8 @@ def _plain(tree: Any, leaf=np.asarray) -> Any:
 
 
 def save_variables(directory: str | os.PathLike, variables: Any, config: FeatNetConfig,
-                   metadata: dict[str, Any] | None = None) -> Path:
-    """Write ``default.msgpack`` and ``default_config.json`` into ``directory`` (created).
+                   metadata: dict[str, Any] | None = None, name: str = DEFAULT_NAME) -> Path:
+    """Write ``NAME.msgpack`` and ``NAME_config.json`` into ``directory`` (created).
 
     Args:
       directory: output folder.
@@ -50,20 +69,23 @@ def save_variables(directory: str | os.PathLike, variables: Any, config: FeatNet
         ``batch_stats`` may be absent (saved as empty).
       config: the :class:`FeatNetConfig` the variables belong to.
       metadata: optional JSON-serialisable dict (e.g. training run, step, validation FPR@95).
+      name: the weights' name NAME (:func:`weights_files`); ``default`` is what a weights
+        folder given as a path loads.
 
     Returns:
       The directory path.
     """
     directory = Path(directory)
+    weights_name, config_name = weights_files(name)
     if "params" not in variables:
         raise CheckpointError(f"{directory}: variables to save lack 'params' "
                               f"(got keys {sorted(variables)})")
     tree = {"params": _plain(variables["params"]),
             "batch_stats": _plain(variables.get("batch_stats", {}))}
     directory.mkdir(parents=True, exist_ok=True)
-    (directory / WEIGHTS_FILE).write_bytes(serialization.to_bytes(tree))
+    (directory / weights_name).write_bytes(serialization.to_bytes(tree))
     doc = {"config": config.to_dict(), "metadata": dict(metadata or {})}
-    (directory / CONFIG_FILE).write_text(json.dumps(doc, indent=2, sort_keys=True, default=str)
+    (directory / config_name).write_text(json.dumps(doc, indent=2, sort_keys=True, default=str)
                                          + "\n")
     return directory
 
@@ -71,7 +93,7 @@ def save_variables(directory: str | os.PathLike, variables: Any, config: FeatNet
 def _read_config(path: Path) -> FeatNetConfig:
     if not path.is_file():
         raise CheckpointError(f"{path}: config file not found (the weights need their "
-                              f"{CONFIG_FILE} beside them)")
+                              f"{path.name} beside them)")
     try:
         doc = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -87,10 +109,11 @@ def _read_config(path: Path) -> FeatNetConfig:
 
 
 def read_metadata(directory: str | os.PathLike) -> dict[str, Any]:
-    """The ``metadata`` dict saved by :func:`save_variables` (``{}`` when none)."""
+    """The ``metadata`` dict saved by :func:`save_variables` (``{}`` when none): of a weights
+    folder's ``default`` weights, or of a ``NAME.msgpack`` file."""
     path = Path(directory)
     path = path / CONFIG_FILE if path.is_dir() else path.with_name(
-        path.stem + "_config.json")
+        path.stem + CONFIG_SUFFIX)
     try:
         doc = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -170,7 +193,7 @@ def load_variables(path: str | os.PathLike, check: bool = True
         if path.suffix != ".msgpack":
             raise CheckpointError(f"{path}: not a weights file (expected a .msgpack file or a "
                                   "weights / checkpoint directory)")
-        weights, cfg_path = path, path.with_name(path.stem + "_config.json")
+        weights, cfg_path = path, path.with_name(path.stem + CONFIG_SUFFIX)
     config = _read_config(cfg_path)
     variables = _read_msgpack(weights)
     if check:
@@ -199,31 +222,74 @@ def _load_training_checkpoint(path: Path, check: bool):
     return jax.tree_util.tree_map(jnp.asarray, variables), config
 
 
-def load_default(check: bool = True) -> tuple[dict[str, Any], FeatNetConfig]:
-    """The pretrained weights shipped in ``featnet_jax/weights/`` -> ``(variables, config)``."""
-    if not (DEFAULT_WEIGHTS_DIR / WEIGHTS_FILE).is_file():
+def available_weights(directory: str | os.PathLike | None = None) -> tuple[str, ...]:
+    """The names of the weights in ``directory`` (default: the package's
+    ``featnet_jax/weights/``): every NAME with both ``NAME.msgpack`` and ``NAME_config.json``
+    there, ``default`` first, the others sorted. ``()`` when there are none."""
+    directory = Path(DEFAULT_WEIGHTS_DIR if directory is None else directory)
+    names = sorted(p.stem for p in directory.glob("*" + WEIGHTS_SUFFIX) if p.is_file()
+                   and NAME_PATTERN.fullmatch(p.stem)
+                   and (directory / (p.stem + CONFIG_SUFFIX)).is_file())
+    return tuple(sorted(names, key=lambda n: n != DEFAULT_NAME))   # stable: default first
+
+
+def load_named(name: str, check: bool = True, directory: str | os.PathLike | None = None
+               ) -> tuple[dict[str, Any], FeatNetConfig]:
+    """The weights called ``name`` (one of :func:`available_weights`) -> ``(variables, config)``.
+
+    Args:
+      name: e.g. ``default`` (the shipped product default, :func:`load_default`).
+      check: verify that names and shapes fit ``FeatNet(config)``.
+      directory: where the named weights lie (default: the package's ``featnet_jax/weights/``).
+
+    Raises:
+      CheckpointError: an unknown name (the message lists the available ones), or missing,
+        corrupt or mismatched files.
+    """
+    directory = Path(DEFAULT_WEIGHTS_DIR if directory is None else directory)
+    weights_path = directory / f"{name}{WEIGHTS_SUFFIX}"
+    if NAME_PATTERN.fullmatch(name) and weights_path.is_file():
+        # a NAME_config.json missing beside it is reported by load_variables
+        return load_variables(weights_path, check=check)
+    available = ", ".join(available_weights(directory)) or "none"
+    if name == DEFAULT_NAME:
         raise CheckpointError(
-            f"{DEFAULT_WEIGHTS_DIR}: no pretrained weights shipped ({WEIGHTS_FILE} missing); "
-            "train a model (python -m experiments.train) and pass its folder as the weights")
-    return load_variables(DEFAULT_WEIGHTS_DIR, check=check)
+            f"{directory}: no pretrained weights shipped ({weights_path.name} missing; "
+            f"available: {available}); train a model (python -m experiments.train) and pass "
+            "its folder as the weights")
+    raise CheckpointError(f"{directory}: no weights named {name!r} (available: {available})")
 
 
-#: How :func:`load_model` describes the shipped weights.
-DEFAULT_WEIGHTS_NAME = "shipped default (featnet_jax/weights)"
+def load_default(check: bool = True) -> tuple[dict[str, Any], FeatNetConfig]:
+    """The pretrained weights shipped in ``featnet_jax/weights/`` -> ``(variables, config)``:
+    ``load_named("default")``."""
+    return load_named(DEFAULT_NAME, check=check)
 
 
-def load_model(checkpoint: str | os.PathLike | None = None
+#: How :func:`load_model` describes shipped weights, by name.
+SHIPPED_DESCRIPTION = "shipped {name} (featnet_jax/weights)"
+#: How :func:`load_model` describes the shipped default weights.
+DEFAULT_WEIGHTS_NAME = SHIPPED_DESCRIPTION.format(name=DEFAULT_NAME)
+
+
+def load_model(checkpoint: str | os.PathLike | None = None, weights: str | None = None
                ) -> tuple[dict[str, Any], FeatNetConfig, str]:
-    """The weights a command line was given: the shipped ones (``checkpoint`` None), or
+    """The weights a command line was given: shipped ones by name (``weights``, one of
+    :func:`available_weights`; the ``default`` ones when neither argument is given), or
     ``checkpoint`` (a ``.msgpack`` file, a weights folder or a training workdir of Orbax
-    checkpoints, see :func:`load_variables`).
+    checkpoints, see :func:`load_variables`). At most one of the two may be given.
 
     Returns ``(variables, config, description)``, the description naming the weights for
-    reports. Raises :class:`CheckpointError` when ``checkpoint`` does not exist or is unusable.
+    reports. Raises :class:`CheckpointError` when both are given, when ``checkpoint`` does not
+    exist or is unusable, or when ``weights`` names no shipped weights.
     """
+    if checkpoint is not None and weights is not None:
+        raise CheckpointError(f"both a checkpoint ({os.fspath(checkpoint)}) and shipped weights "
+                              f"by name ({weights!r}) given (--checkpoint, --weights): pass one")
     if checkpoint is None:
-        variables, config = load_default()
-        return variables, config, DEFAULT_WEIGHTS_NAME
+        name = DEFAULT_NAME if weights is None else weights
+        variables, config = load_named(name)
+        return variables, config, SHIPPED_DESCRIPTION.format(name=name)
     if not os.path.exists(checkpoint):
         raise CheckpointError(f"{checkpoint}: no such checkpoint file or folder (pass a .msgpack "
                               "file, a weights folder or a training workdir)")
@@ -231,5 +297,6 @@ def load_model(checkpoint: str | os.PathLike | None = None
     return variables, config, os.fspath(checkpoint)
 
 
-__all__ = ["save_variables", "load_variables", "load_default", "load_model", "read_metadata",
-           "check_variables", "WEIGHTS_FILE", "CONFIG_FILE", "DEFAULT_WEIGHTS_DIR"]
+__all__ = ["save_variables", "load_variables", "load_default", "load_named", "load_model",
+           "available_weights", "weights_files", "read_metadata", "check_variables",
+           "DEFAULT_NAME", "WEIGHTS_FILE", "CONFIG_FILE", "DEFAULT_WEIGHTS_DIR"]

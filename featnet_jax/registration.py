@@ -40,6 +40,11 @@ from featnet_jax.features import Features
 MIN_INLIERS = 4
 """Fewest inliers of the final model for ``success`` (3-point sample + one supporter)."""
 
+NULL_PERMUTATIONS = 3
+"""Random re-pairings of the matches :func:`null_inliers` scores (it keeps the largest count)."""
+_NULL_STREAM = 1
+"""Folded into the pair's RANSAC key for :func:`null_inliers` (a stream of its own)."""
+
 _DEGENERATE_SIN = 1e-3
 """Samples whose triangle (in src or dst) has sin(angle at vertex 0) below this are degenerate."""
 _DEGENERATE_AREA = 1e-6
@@ -360,6 +365,50 @@ def ransac(src: jax.Array, dst: jax.Array, key: jax.Array, mask: jax.Array | Non
     return RansacResult(T, num_inliers, iterations, success, inl)
 
 
+@functools.partial(jax.jit, static_argnames=("config", "permutations"))
+def null_inliers(src: jax.Array, dst: jax.Array, key: jax.Array, mask: jax.Array | None = None,
+                 config: RansacConfig = RansacConfig(),
+                 permutations: int = NULL_PERMUTATIONS) -> jax.Array:
+    """Chance consensus of putative correspondences: the inliers RANSAC finds once the pairing
+    is destroyed, a per-pair null for :func:`ransac`'s inlier count.
+
+    The valid target points are randomly permuted among the valid source points
+    (``permutations`` times) and the same RANSAC runs on each re-pairing; the result is the
+    largest inlier count. It measures how much consensus the keypoints' geometry alone gives
+    (dense, compact clouds give more by chance), so that the real count can be judged against
+    it (:mod:`featnet_jax.acceptance`).
+
+    Args:
+      src: (C, 3) float32, source points, metres.
+      dst: (C, 3) float32, corresponding target points, metres.
+      key: a ``jax.random`` key (e.g. the pair's RANSAC key: a stream of its own is folded out
+        of it); the result is a deterministic function of (inputs, key).
+      mask: (C,) bool or None; correspondences where False are neither permuted nor counted.
+      config: :class:`RansacConfig` (static), as for the real registration.
+      permutations: random re-pairings (static).
+
+    Returns:
+      () int32, the most inliers over the re-pairings.
+    """
+    src = jnp.asarray(src, jnp.float32)
+    dst = jnp.asarray(dst, jnp.float32)
+    C = src.shape[0]
+    mask = jnp.ones((C,), bool) if mask is None else jnp.asarray(mask, bool)
+    # Valid correspondences first, in row order; the mask then is a prefix.
+    order = jnp.argsort(jnp.where(mask, 0, 1), stable=True)
+    src_v, dst_v = src[order], dst[order]
+    mask_v = jnp.arange(C) < jnp.sum(mask, dtype=jnp.int32)
+
+    def one(k):
+        k_perm, k_ransac = jax.random.split(k)
+        # A random order of the valid rows, the invalid ones last (keys above every uniform).
+        perm = jnp.argsort(jnp.where(mask_v, jax.random.uniform(k_perm, (C,)), 2.0))
+        return ransac(src_v, dst_v[perm], k_ransac, mask_v, config).num_inliers
+
+    keys = jax.random.split(jax.random.fold_in(key, _NULL_STREAM), permutations)
+    return jnp.max(jax.lax.map(one, keys))
+
+
 @functools.partial(jax.jit, static_argnames=("config",))
 def register_features(f_src: Features, f_tgt: Features, key: jax.Array,
                       config: RansacConfig = RansacConfig()) -> RegistrationResult:
@@ -383,3 +432,14 @@ def register_features(f_src: Features, f_tgt: Features, key: jax.Array,
     src_idx = jnp.arange(f_src.keypoints.shape[0], dtype=jnp.int32)
     return RegistrationResult(res.transform, res.num_inliers, res.iterations, res.success,
                               jnp.sum(valid, dtype=jnp.int32), src_idx, tgt_idx)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def registration_null(f_src: Features, f_tgt: Features, result: RegistrationResult,
+                      key: jax.Array, config: RansacConfig = RansacConfig()) -> jax.Array:
+    """:func:`null_inliers` of the matches of :func:`register_features`'s ``result`` (the same
+    valid source keypoints and their matched target keypoints; ``key``: the pair's RANSAC key).
+
+    Returns () int32, the chance inlier count to judge ``result.num_inliers`` against."""
+    valid = jnp.asarray(f_src.mask, bool) & jnp.any(f_tgt.mask)
+    return null_inliers(f_src.keypoints, f_tgt.keypoints[result.tgt_idx], key, valid, config)

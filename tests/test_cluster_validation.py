@@ -106,3 +106,21 @@ def test_descriptor_task_takes_the_same_route(variables):
     ev = ClusterValidation(ds, CFG)
     np.testing.assert_array_equal(res["distances"], ev.distances(variables))
     assert res["num_pairs"] == 8 and res["fpr95"] == ev.run(variables)["fpr95"]
+
+
+def test_group_cluster_random_subset_samples_the_whole_ball():
+    """Cluster files written in spatial order (x first): the first nsample points are a slab
+    of the ball; the random subset (seeded) spreads over all of it."""
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-2, 2, (4000, 3)).astype(np.float32)
+    pts = pts[np.linalg.norm(pts, axis=1) <= 2.0]
+    pts = pts[np.argsort(pts[:, 0])]
+    first, n_first = group_cluster(pts, 2.0, 64)
+    sub, n_sub = group_cluster(pts, 2.0, 64, np.random.default_rng(0))
+    assert n_first == n_sub == 64
+    assert first[:, 0].mean() * 2.0 < -1.0            # the slab at the low-x end
+    assert abs(sub[:, 0].mean() * 2.0) < 0.4          # a sample of the ball
+    rows = {tuple(r) for r in pts / 2.0}
+    assert all(tuple(r) in rows for r in sub) and len({tuple(r) for r in sub}) == 64
+    again, _ = group_cluster(pts, 2.0, 64, np.random.default_rng(0))
+    np.testing.assert_array_equal(sub, again)         # seeded

@@ -1,4 +1,5 @@
-"""Weights saving/loading: round trip, shape check, and clear errors for missing/corrupt files."""
+"""Weights saving/loading: round trip, shape check, clear errors for missing/corrupt files, and
+weights by name (the registry of featnet_jax/weights, --weights, export_weights --name)."""
 import json
 
 import jax
@@ -125,3 +126,126 @@ def test_shipped_weights_load_if_present():
         pytest.skip("no default weights shipped in featnet_jax/weights/ yet")
     v, cfg = load_default()  # includes the names/shapes check against FeatNet(cfg)
     assert set(v) == {"params", "batch_stats"}
+
+
+def _model_variables(seed):
+    """Random values in the names/shapes of FeatNet(TINY)'s variables (no computation)."""
+    from featnet_jax.model import FeatNet
+
+    shapes = jax.eval_shape(lambda x: FeatNet(TINY).init(jax.random.key(0), x, False),
+                            jax.ShapeDtypeStruct((1, TINY.nsample, 3), jnp.float32))
+    rng = np.random.default_rng(seed)
+    return jax.tree_util.tree_map(lambda s: rng.normal(size=s.shape).astype(np.float32),
+                                  dict(shapes))
+
+
+def test_named_weights_in_a_directory(tmp_path):
+    assert pretrained.available_weights(tmp_path) == ()
+    save_variables(tmp_path, _random_variables(0), TINY)
+    save_variables(tmp_path, _random_variables(1), TINY, metadata={"run": "weak"}, name="weak")
+    save_variables(tmp_path, _random_variables(2), TINY, name="b-2")
+    (tmp_path / "orphan.msgpack").write_bytes((tmp_path / "weak.msgpack").read_bytes())
+    (tmp_path / "notes.txt").write_text("not weights")
+    assert (tmp_path / "weak.msgpack").is_file() and (tmp_path / "weak_config.json").is_file()
+    # default first, then sorted; a .msgpack without its NAME_config.json is not listed
+    assert pretrained.available_weights(tmp_path) == ("default", "b-2", "weak")
+    for seed, name in enumerate(("default", "weak", "b-2")):
+        v, cfg = pretrained.load_named(name, check=False, directory=tmp_path)
+        _assert_trees_equal(v, _random_variables(seed))
+        assert cfg == TINY
+    assert read_metadata(tmp_path / "weak.msgpack") == {"run": "weak"}
+    # a folder given as a path loads its default weights, as before
+    _assert_trees_equal(load_variables(tmp_path, check=False)[0], _random_variables(0))
+
+
+def test_unknown_or_bad_weights_name(tmp_path):
+    with pytest.raises(CheckpointError, match=r"no pretrained weights shipped \(default\.msgpack "
+                                              r"missing; available: none\)"):
+        pretrained.load_named("default", directory=tmp_path)
+    save_variables(tmp_path, _random_variables(), TINY)
+    save_variables(tmp_path, _random_variables(), TINY, name="weak")
+    for name in ("nope", "../weak", ""):
+        with pytest.raises(CheckpointError, match=r"no weights named .* \(available: default, "
+                                                  r"weak\)"):
+            pretrained.load_named(name, directory=tmp_path)
+    (tmp_path / "orphan.msgpack").write_bytes((tmp_path / "weak.msgpack").read_bytes())
+    with pytest.raises(CheckpointError, match=r"orphan_config\.json: config file not found"):
+        pretrained.load_named("orphan", directory=tmp_path)
+    for name in ("../up", "a b", "", "-x"):
+        with pytest.raises(CheckpointError, match=r"is not a plain name"):
+            save_variables(tmp_path, _random_variables(), TINY, name=name)
+    assert not (tmp_path.parent / "up.msgpack").exists()
+
+
+def test_load_model_by_name(monkeypatch, tmp_path):
+    monkeypatch.setattr(pretrained, "DEFAULT_WEIGHTS_DIR", tmp_path / "weights")
+    save_variables(tmp_path / "weights", _model_variables(0), TINY)
+    save_variables(tmp_path / "weights", _model_variables(1), TINY, name="weak")
+    v, cfg, description = pretrained.load_model()
+    _assert_trees_equal(v, _model_variables(0))
+    assert description == pretrained.DEFAULT_WEIGHTS_NAME == "shipped default (featnet_jax/weights)"
+    v, cfg, description = pretrained.load_model(weights="weak")   # names/shapes checked too
+    _assert_trees_equal(v, _model_variables(1))
+    assert cfg == TINY and description == "shipped weak (featnet_jax/weights)"
+    assert pretrained.load_model(weights="default")[2] == pretrained.DEFAULT_WEIGHTS_NAME
+    with pytest.raises(CheckpointError, match=r"no weights named 'strong' \(available: default, "
+                                              r"weak\)"):
+        pretrained.load_model(weights="strong")
+    with pytest.raises(CheckpointError, match=r"both a checkpoint .* and shipped weights by name "
+                                              r"\('weak'\) given .*pass one"):
+        pretrained.load_model(tmp_path / "weights", weights="weak")
+
+
+def test_shipped_names_load():
+    names = pretrained.available_weights()
+    if not names:
+        pytest.skip("no weights shipped in featnet_jax/weights/ yet")
+    assert ("default" in names) == (names[0] == "default")
+    for name in names:
+        v, cfg = pretrained.load_named(name)   # includes the names/shapes check
+        assert set(v) == {"params", "batch_stats"} and isinstance(cfg, FeatNetConfig)
+
+
+def test_register_cli_lists_and_checks_weights_names():
+    from _cli import run_cli
+
+    r = run_cli("register", "--help")
+    assert r.returncode == 0, r.stderr
+    names = pretrained.available_weights()
+    # absl wraps the help text: compare with whitespace collapsed
+    assert "--weights: Shipped weights by name" in " ".join(r.stdout.split())
+    assert f"shipped: {', '.join(names) or 'none'}." in " ".join(r.stdout.split())
+    r = run_cli("register", "--demo", "--weights=no_such_weights")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert (f"no weights named 'no_such_weights' (available: {', '.join(names) or 'none'})"
+            in r.stderr), r.stderr
+
+
+def test_export_weights_cli_name(tmp_path):
+    """export_weights --name=weak writes weak.msgpack + weak_config.json that load by name."""
+    import optax
+    from flax.training import train_state
+
+    from _cli import run_cli
+    from featnet_jax.checkpointing import PhaseCheckpointer, phase_dir
+
+    class State(train_state.TrainState):
+        batch_stats: dict
+
+    v = _model_variables(3)
+    state = State.create(apply_fn=None, params=v["params"], tx=optax.sgd(1.0),
+                         batch_stats=v["batch_stats"])
+    c = PhaseCheckpointer(phase_dir(tmp_path / "run", "full"), async_save=False)
+    c.save(5, state, jax.random.key(0), {"phase": "full", "model_config": TINY.to_dict()})
+    c.close()
+    out = tmp_path / "weights"
+    r = run_cli("export_weights", f"--workdir={tmp_path / 'run'}", f"--out={out}",
+                "--name=../weak")
+    assert r.returncode == 2 and "is not a plain name" in r.stderr, r.stderr
+    r = run_cli("export_weights", f"--workdir={tmp_path / 'run'}", f"--out={out}", "--name=weak")
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["weak.msgpack", "weak_config.json"]
+    assert pretrained.available_weights(out) == ("weak",)
+    loaded, cfg = pretrained.load_named("weak", directory=out)
+    _assert_trees_equal(loaded, v)
+    assert cfg == TINY and read_metadata(out / "weak.msgpack")["step"] == 5

@@ -110,7 +110,7 @@ def test_register_demo(checkpoint, tmp_path):
                 f"--compilation_cache={cache}")
     assert r.returncode in (0, FAILED), r.stderr
     assert any(cache.iterdir()), "--compilation_cache: no compiled executable was stored"
-    assert "error vs ground truth: RTE" in r.stdout and "after VoxelGrid" in r.stdout
+    assert "error vs ground truth: RTE" in r.stdout and "VoxelGrid" in r.stdout   # applied or skipped
     if r.returncode == FAILED:   # random weights may fail; then the message says why
         assert "registration failed:" in r.stderr and "Traceback" not in r.stderr
 

@@ -11,7 +11,8 @@ from featnet_jax.config import RansacConfig
 from featnet_jax.features import Features
 from featnet_jax.geometry import make_transform, rre_deg, rte
 from featnet_jax.registration import (MIN_INLIERS, _fit_minimal, kabsch, match_descriptors,
-                                      ransac, register_features)
+                                      null_inliers, ransac, register_features,
+                                      registration_null)
 
 
 def _random_rigid(rng):
@@ -160,6 +161,55 @@ def test_ransac_fails_on_pure_outliers():
     assert not bool(res.success)
     assert int(res.num_inliers) < MIN_INLIERS
     assert int(res.iterations) == RansacConfig().max_iterations
+
+
+#: A cap that keeps the chance-consensus tests quick (the null always runs to the cap).
+_NULL_RANSAC = RansacConfig(max_iterations=2000)
+
+
+def test_null_inliers_of_a_true_pairing_is_far_below_its_consensus():
+    """Matches with a known transform (30 % inliers): re-paired at random they lose it."""
+    src, dst, _, inl = _problem(np.random.default_rng(4), C=512)
+    key = jax.random.key(0)
+    real = int(ransac(src, dst, key, config=_NULL_RANSAC).num_inliers)
+    null = int(null_inliers(src, dst, key, config=_NULL_RANSAC))
+    assert real == inl.sum()
+    assert MIN_INLIERS - 1 <= null and real / max(null, 1) > 10
+
+
+def test_null_inliers_of_shuffled_matches_is_their_own_consensus():
+    """Matches with no true pairing in a compact volume (chance consensus is high): the real
+    count is itself chance, so its lift over the null is near 1."""
+    rng = np.random.default_rng(7)
+    src, dst, _, _ = _problem(rng, C=512, outlier_ratio=1.0, extent=2.0)
+    key = jax.random.key(3)
+    real = int(ransac(src, dst, key, config=_NULL_RANSAC).num_inliers)
+    null = int(null_inliers(src, dst, key, config=_NULL_RANSAC))
+    assert null > 30
+    assert 0.8 < real / null < 1.25
+
+
+def test_null_inliers_ignores_masked_rows_and_is_deterministic():
+    src, dst, _, _ = _problem(np.random.default_rng(8), C=256, outlier_ratio=1.0, extent=4.0)
+    mask = np.arange(256) % 3 != 0
+    key = jax.random.key(5)
+    a = int(null_inliers(src, dst, key, mask, _NULL_RANSAC))
+    moved = np.where(mask[:, None], dst, 1e3).astype(np.float32)
+    assert int(null_inliers(src, moved, key, mask, _NULL_RANSAC)) == a
+    assert int(null_inliers(src, dst, key, mask, _NULL_RANSAC)) == a
+
+
+def test_registration_null_uses_the_registration_matches():
+    rng = np.random.default_rng(9)
+    M, d = 64, 8
+    desc = rng.normal(size=(M, d)).astype(np.float32)
+    kp = rng.uniform(-4, 4, (M, 3)).astype(np.float32)
+    mask = np.arange(M) < 50
+    f = Features(kp, desc, np.zeros(M, np.float32), np.zeros(M, np.float32), mask, np.int32(50))
+    key = jax.random.key(1)
+    res = register_features(f, f, key, _NULL_RANSAC)
+    expect = null_inliers(kp, kp[np.asarray(res.tgt_idx)], key, mask, _NULL_RANSAC)
+    assert int(registration_null(f, f, res, key, _NULL_RANSAC)) == int(expect)
 
 
 # Small configs shared by several tests (each distinct config/shape compiles once).

@@ -1,6 +1,7 @@
 """featnet_jax.pipeline (register two clouds end to end) in-process, with what it uses: cloud
 loading and feature files (featnet_jax.io), the example dataset behind the registry, and the
-command line's imports (no simulator unless --demo)."""
+command line's imports (no simulator unless --demo). The preparation of a cloud alone:
+tests/test_preparation.py; ICP's keep-or-not rule alone: tests/test_refinement.py."""
 from __future__ import annotations
 
 import json
@@ -14,19 +15,22 @@ from _cli import EXAMPLE, REPO, random_variables
 from _street import street_pair
 
 from featnet_jax import pipeline
-from featnet_jax.acceptance import ACCEPT_STATISTIC, ACCEPT_THRESHOLD, Evidence, rejection_reason
+from featnet_jax.acceptance import (ACCEPT_STATISTIC, ACCEPT_THRESHOLD, STATISTICS, Evidence,
+                                    rejection_reason)
 from featnet_jax.config import RansacConfig
 from featnet_jax.datasets import DATASETS, ExampleDataset, get_dataset
-from featnet_jax.errors import DatasetError, PointCloudError
+from featnet_jax.errors import DatasetError
 from featnet_jax.geometry import rre_deg, rte
 from featnet_jax.features import Features
 from featnet_jax.io import features_array, load_cloud, save_features
+from featnet_jax.preparation import Preparation
+from featnet_jax.refinement import IcpResult
 from featnet_jax.registration import RegistrationResult
 
 SHIFT = np.array([4.0, -3.0, 0.5], np.float32)
 RANSAC = RansacConfig(max_iterations=1000)
 #: the clouds as given (no VoxelGrid): keypoints are points of the input, shifts stay exact
-AS_GIVEN = pipeline.Preparation(voxel_size=0.0)
+AS_GIVEN = Preparation(voxel_size=0.0)
 #: Points of the test clouds, and of their downsampled copies: both pad to 2,048 points, so
 #: that one compiled program serves every test
 POINTS, DOWNSAMPLED = 2000, 1990
@@ -66,9 +70,12 @@ def test_register_recovers_a_shift_with_icp(model, pair):
     d = r.to_dict()
     assert list(d) == ["success", "failure_reason", "transform", "keypoints_src",
                        "keypoints_tgt", "putative_matches", "num_inliers", "inlier_ratio",
-                       "ransac_iterations", "ransac_hit_cap", "ransac_threshold", "preparation",
+                       "ransac_iterations", "ransac_hit_cap", "ransac_threshold",
+                       "null_inliers", "inlier_excess", "preparation",
                        "config", "ransac", "icp", "timing_s"]
-    assert set(d["timing_s"]) == {"prepare", "features_src", "features_tgt", "ransac", "icp"}
+    assert d["inlier_excess"] == r.num_inliers - r.null_inliers == r.evidence.inlier_excess
+    assert set(d["timing_s"]) == {"prepare", "features_src", "features_tgt", "ransac", "null",
+                                  "icp"}
     assert d["ransac"]["transform"] == r.transform_ransac.tolist()
     assert set(d["ransac"]) == {"transform", "fitness", "inlier_rmse"}
     assert set(d["icp"]) == {"transform", "fitness", "inlier_rmse", "kept", "reason"}
@@ -80,58 +87,13 @@ def test_register_downsamples_with_its_seed(model, pair):
     variables, config = model
     src, tgt = pair
     r = pipeline.register(src, tgt, variables, config, RANSAC, seed=7,
-                          preparation=pipeline.Preparation(voxel_size=0, num_points=DOWNSAMPLED))
+                          preparation=Preparation(voxel_size=0, num_points=DOWNSAMPLED))
     rng = np.random.default_rng(7)
     np.testing.assert_array_equal(r.points_src, src[rng.permutation(len(src))[:DOWNSAMPLED]])
     np.testing.assert_array_equal(r.points_tgt, tgt[rng.permutation(len(tgt))[:DOWNSAMPLED]])
     assert dict(r.src.steps) == {"input": POINTS, "random_subset": DOWNSAMPLED}
     assert "icp" not in r.to_dict() and r.icp is None
     np.testing.assert_array_equal(r.transform, r.transform_ransac)
-
-
-def test_prepare_steps_and_as_given():
-    pts = np.random.default_rng(0).uniform(-20, 20, (3000, 3)).astype(np.float32)
-    c = pipeline.prepare(pts, np.random.default_rng(0), AS_GIVEN)
-    np.testing.assert_array_equal(c.points, pts)           # no step: the cloud as given
-    assert c.steps == (("input", 3000),) and not c.origin.any()
-    c = pipeline.prepare(pts, np.random.default_rng(0),
-                         pipeline.Preparation(max_range=15.0, voxel_size=2.0, num_points=500))
-    names = [k for k, _ in c.steps]
-    assert names == ["input", "range_crop", "voxel_grid", "random_subset"]
-    counts = dict(c.steps)
-    assert counts["range_crop"] == int(np.sum(np.linalg.norm(pts, axis=1) <= 15.0))
-    assert counts["random_subset"] == 500 == len(c.points) < counts["voxel_grid"]
-    assert np.linalg.norm(c.points, axis=1).max() <= 15.0 + 1e-4
-    with pytest.raises(PointCloudError, match="--max_range"):
-        pipeline.prepare(pts + 100, np.random.default_rng(0), pipeline.Preparation(max_range=1))
-    with pytest.raises(PointCloudError, match="must be >= 0"):
-        pipeline.Preparation(voxel_size=-1)
-
-
-def test_voxel_grid_is_the_mean_per_voxel():
-    rng = np.random.default_rng(1)
-    pts = rng.uniform(-3, 3, (5000, 3))
-    v = pipeline.voxel_grid(pts, 0.7)
-    keys = {}
-    for p in pts:
-        keys.setdefault(tuple(np.floor(p / 0.7).astype(int)), []).append(p)
-    expect = np.array([np.mean(keys[k], axis=0) for k in sorted(keys)])
-    np.testing.assert_allclose(v, expect, atol=1e-12)
-
-
-def test_origin_is_rounded_bbox_centre():
-    pts = np.array([[1e6 + 3.0, -4e5, 10.0], [1e6 + 40.0, -4e5 + 7.0, 12.0]])
-    np.testing.assert_array_equal(pipeline.cloud_origin(pts), [1e6, -4e5, 0.0])
-    assert not pipeline.cloud_origin(pts - pts.mean(0)).any()
-    T = np.eye(4)
-    T[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
-    T[:3, 3] = [1.0, 2.0, 3.0]
-    o_s, o_t = np.array([1e6, 0.0, 0.0]), np.array([2e6, 5e5, 0.0])
-    G = pipeline.from_local(T, o_s, o_t)
-    x = np.array([0.5, -0.25, 2.0])
-    np.testing.assert_allclose(G[:3, :3] @ (x + o_s) + G[:3, 3],
-                               T[:3, :3] @ x + T[:3, 3] + o_t, atol=1e-9)
-    np.testing.assert_allclose(pipeline.to_local(G, o_s, o_t), T, atol=1e-9)
 
 
 @pytest.mark.parametrize("icp", [False, True])
@@ -154,15 +116,15 @@ def test_georeferenced_offset_gives_the_same_transform(model, pair, icp):
 
 
 def test_icp_that_wanders_off_is_rejected(model, pair, monkeypatch):
-    """An ICP result with better fitness that moved 3 m from RANSAC's estimate is not kept;
-    one with worse fitness neither; a small, better refinement is."""
+    """An ICP result with better fitness that moved 3 m from RANSAC's estimate is not kept
+    (the rule alone: tests/test_refinement.py)."""
     variables, config = model
     src, tgt = pair
 
     def wandering(s, t, T_init, max_distance=1.0, normal_radius=1.0):
         T = np.array(T_init, np.float64)
         T[0, 3] += 3.0
-        return pipeline.IcpResult(T, 1.0, 0.01)
+        return IcpResult(T, 1.0, 0.01)
 
     monkeypatch.setattr(pipeline, "icp_refine", wandering)
     r = pipeline.register(src, tgt, variables, config, RANSAC, icp=True, preparation=AS_GIVEN)
@@ -170,26 +132,23 @@ def test_icp_that_wanders_off_is_rejected(model, pair, monkeypatch):
     np.testing.assert_array_equal(r.transform, r.transform_ransac)
     assert r.to_dict()["icp"]["kept"] is False
 
-    T0 = np.eye(4)
-    ransac = pipeline.IcpResult(T0, 0.8, 0.2)
-    worse = pipeline.icp_decision(ransac, pipeline.IcpResult(T0, 0.7, 0.1))
-    assert not worse.kept and "below RANSAC's" in worse.reason
-    T1 = T0.copy()
-    T1[:3, 3] = [0.1, 0.0, 0.0]
-    assert pipeline.icp_decision(ransac, pipeline.IcpResult(T1, 0.9, 0.1)).kept
-
 
 def test_untrusted_evidence_is_a_failure():
     """Few inliers at the iteration cap (as two clouds of different places give): rejected by
     the calibrated rule, with the evidence in the message."""
-    ev = Evidence(6, 1024, 10_000, 10_000)
+    ev = Evidence(6, 1024, 10_000, 10_000, 5)
     assert ev.hit_cap and ev.inlier_ratio == 6 / 1024
+    assert ev.inlier_excess == 1 and ev.inlier_lift == 6 / 5
     msg = rejection_reason(ev)
     assert msg.startswith("registration not trusted: 6 RANSAC inliers among 1024 matches")
-    assert ACCEPT_STATISTIC in msg and "at the iteration cap" in msg
-    strong = Evidence(300, 1024, 200, 10_000)
+    assert ACCEPT_STATISTIC in msg and "at the iteration cap" in msg and "5 by chance" in msg
+    strong = Evidence(300, 1024, 200, 10_000, 5)
     assert rejection_reason(strong) is None
     assert strong.statistic(ACCEPT_STATISTIC) >= ACCEPT_THRESHOLD > ev.statistic(ACCEPT_STATISTIC)
+    # Chance consensus as high as the inliers (a dense, compact pair): not trusted either.
+    assert rejection_reason(Evidence(300, 1024, 10_000, 10_000, 300)) is not None
+    assert Evidence(3, 8, 10, 10, 0).inlier_lift == 3.0
+    assert set(STATISTICS) >= {ACCEPT_STATISTIC, "inlier_excess", "inlier_lift"}
 
 
 def _features(num_valid: int) -> Features:
@@ -206,12 +165,14 @@ def _result(success: bool, inliers: int = 2, matches: int = 8) -> RegistrationRe
 
 def test_registration_failure_messages():
     strong = _result(True, 900, 1000)
-    assert pipeline.registration_failure(_features(8), _features(8), strong) is None
-    msg = pipeline.registration_failure(_features(8), _features(8), _result(True, 4, 1000))
+    assert pipeline.registration_failure(_features(8), _features(8), strong, 4) is None
+    msg = pipeline.registration_failure(_features(8), _features(8), _result(True, 4, 1000), 4)
     assert msg.startswith("registration not trusted: 4 RANSAC inliers among 1000 matches")
-    msg = pipeline.registration_failure(_features(2), _features(8), _result(True))
+    msg = pipeline.registration_failure(_features(8), _features(8), strong, 900)
+    assert msg.startswith("registration not trusted: 900 RANSAC inliers")
+    msg = pipeline.registration_failure(_features(2), _features(8), _result(True), 0)
     assert msg.startswith("too few keypoints (source 2, target 8")
-    msg = pipeline.registration_failure(_features(8), _features(8), _result(False))
+    msg = pipeline.registration_failure(_features(8), _features(8), _result(False), 0)
     assert msg.startswith("RANSAC found no model (2 inliers among 8 matches)")
 
 

@@ -1,9 +1,10 @@
 """A folder of scans in any format of :func:`featnet_jax.io.read_point_cloud`.
 
-``.bin`` (3, 4 or 6 columns), ``.npy``, ``.ply``, ``.pcd``, ``.csv`` / ``.xyz`` / ``.txt`` with
-named columns (e.g. the ETH registration datasets). Scans are sorted by file name and numbered
-from 0. An optional ``groundtruths.txt`` in the folder (the Oxford test format, indices into that
-order) provides registration test pairs.
+Every file whose extension the reader takes (:data:`featnet_jax.io.SUPPORTED_EXTENSIONS`:
+``.bin`` with 3, 4 or 6 columns, ``.npy``, ``.ply``, ``.pcd``, ``.vtk``, ``.las`` / ``.laz``,
+``.csv`` / ``.xyz`` / ``.txt`` with named columns, e.g. the ETH registration datasets). Scans
+are sorted by file name and numbered from 0. An optional ``groundtruths.txt`` in the folder (the
+Oxford test format, indices into that order) provides registration test pairs.
 """
 from __future__ import annotations
 
@@ -16,8 +17,7 @@ import numpy as np
 from featnet_jax.datasets.base import register
 from featnet_jax.datasets.oxford import read_groundtruths
 from featnet_jax.errors import DatasetError
-
-EXTENSIONS = (".bin", ".npy", ".ply", ".pcd", ".csv", ".xyz", ".txt")
+from featnet_jax.io import SUPPORTED_EXTENSIONS, read_point_cloud
 
 
 @register("generic")
@@ -37,19 +37,17 @@ class GenericDataset:
             raise DatasetError(f"{self.root}: scan folder not found")
         self.cols = cols
         self.paths = sorted(p for p in self.root.iterdir()
-                            if p.is_file() and p.suffix.lower() in EXTENSIONS
+                            if p.is_file() and p.suffix.lower() in SUPPORTED_EXTENSIONS
                             and p.name != "groundtruths.txt")
         if not self.paths:
             raise DatasetError(
-                f"{self.root}: no point cloud files (extensions {', '.join(EXTENSIONS)})")
+                f"{self.root}: no point cloud files (extensions {', '.join(SUPPORTED_EXTENSIONS)})")
 
     def __len__(self) -> int:
         return len(self.paths)
 
     def load(self, index: int) -> np.ndarray:
         """Scan ``index``: ``(N, 3 + C)`` float32, ``x y z`` then the file's further columns."""
-        from featnet_jax.io import read_point_cloud
-
         pc = read_point_cloud(self.paths[index], cols=self.cols)
         points = pc.points.astype(np.float32)   # the reader keeps float64 coordinates
         return points if pc.extra is None else np.concatenate([points, pc.extra], axis=1)

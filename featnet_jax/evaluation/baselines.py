@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from featnet_jax.config import FeatNetConfig
-from featnet_jax.features import Features
+from featnet_jax.features import Features, to_numpy
 from featnet_jax.grouping import ball_query, group_points
 from featnet_jax.inference import detect_and_describe
 from featnet_jax.model import FeatNet
@@ -221,11 +221,6 @@ def _from_indices(points: np.ndarray, idx: np.ndarray, desc: np.ndarray, m: int)
     de[:k] = desc[:k]
     mask = np.arange(m) < k
     return Features(kp, de, np.zeros(m, np.float32), np.zeros(m, np.float32), mask, np.int32(k))
-
-
-def to_numpy(features: Features) -> Features:
-    """A :class:`Features` with NumPy fields (from JAX arrays)."""
-    return Features(*(np.asarray(f) for f in features))
 
 
 # ------------------------------------------------------------------ methods

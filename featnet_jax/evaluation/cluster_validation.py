@@ -32,22 +32,34 @@ from featnet_jax.model import FeatNet
 TABLE1_RADIUS = 2.0
 
 
-def group_cluster(points: np.ndarray, radius: float, nsample: int) -> tuple[np.ndarray, int]:
+#: Stream of the random ball subsets (with the evaluator's seed), apart from the pair subset's.
+SUBSET_STREAM = 1
+
+
+def group_cluster(points: np.ndarray, radius: float, nsample: int,
+                  rng: np.random.Generator | None = None) -> tuple[np.ndarray, int]:
     """The cluster at the origin of a cluster file, as the network sees it.
 
     Args:
       points: (N, 3) float32, metres, centred at the keypoint (the origin).
       radius: r, metres (paper: 2.0).
       nsample: points per cluster.
+      rng: when given and the ball holds more than ``nsample`` points, a random subset of them
+        (as the keyed ball query of training); None: the first ``nsample`` in file order (the
+        ball-query semantics of ``grouping.ball_query`` without a key). Cluster files are often
+        written in a spatial order (the simulator's by voxel, x first), so their first points are
+        a slab of the ball, not a sample of it.
 
     Returns:
-      ``(grouped (nsample, 3) float32 = p / r, count)``: the first ``nsample`` points within r of
-      the origin in file order, padded by repeating the first (the ball-query semantics of
-      ``grouping.ball_query`` without a key), and how many distinct points that is
+      ``(grouped (nsample, 3) float32 = p / r, count)``: the chosen points within r of the
+      origin, padded by repeating the first, and how many distinct points that is
       (``min(in-ball, nsample)``); zeros and ``count = 0`` for an empty ball.
     """
     d2 = np.einsum("ij,ij->i", points, points)
-    inside = np.flatnonzero(d2 <= radius * radius)[:nsample]
+    inside = np.flatnonzero(d2 <= radius * radius)
+    if rng is not None and inside.size > nsample:
+        inside = np.sort(rng.choice(inside, nsample, replace=False))
+    inside = inside[:nsample]
     if inside.size == 0:
         return np.zeros((nsample, 3), np.float32), 0
     idx = np.concatenate([inside, np.full(nsample - inside.size, inside[0])])
@@ -97,7 +109,7 @@ class ClusterValidation:
       config: the model's config (``radius``, ``nsample``, ``orientation``).
       num_pairs: a balanced random subset of this many pairs (0: all).
       batch_size: clusters per jitted call.
-      seed: seed of the subset.
+      seed: seed of the pair subset and of each ball's random subset of nsample points.
       rotate: rotate into the detector's orientation (default ``config.use_rotation``).
       max_pairs: only the first ``max_pairs`` pairs of the file (None: all), before the subset.
 
@@ -114,9 +126,12 @@ class ClusterValidation:
             keep = _balanced_subset(np.array([p[2] for p in pairs]), num_pairs, seed)
             pairs = [pairs[i] for i in keep]
         grouped, counts, labels = [], [], []
+        sampler = np.random.default_rng([int(seed), SUBSET_STREAM])
         for f0, f1, label in pairs:
-            g0, n0 = group_cluster(dataset.load_cluster(f0)[:, :3], config.radius, config.nsample)
-            g1, n1 = group_cluster(dataset.load_cluster(f1)[:, :3], config.radius, config.nsample)
+            g0, n0 = group_cluster(dataset.load_cluster(f0)[:, :3], config.radius, config.nsample,
+                                   sampler)
+            g1, n1 = group_cluster(dataset.load_cluster(f1)[:, :3], config.radius, config.nsample,
+                                   sampler)
             if n0 and n1:
                 grouped += [g0, g1]
                 counts += [n0, n1]

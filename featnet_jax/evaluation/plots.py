@@ -16,6 +16,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 
+from featnet_jax.geometry import transform_points  # noqa: E402
+
 
 def _save(fig, path: str | os.PathLike) -> str:
     path = os.fspath(path)
@@ -87,7 +89,6 @@ def plot_registration(src_points: np.ndarray, tgt_points: np.ndarray, transform:
         inlier matches are drawn green, outliers red (a random subset of at most ``max_lines``).
       inlier_mask: (C,) bool.
     """
-    from featnet_jax.geometry import transform_points
     T = np.asarray(transform, np.float64)
     src_w = transform_points(T, np.asarray(src_points, np.float64))
     tgt = np.asarray(tgt_points, np.float64)

@@ -35,6 +35,7 @@ from featnet_jax.evaluation import metrics
 from featnet_jax.evaluation.baselines import (METHODS, BaselineConfig, compute_features,
                                               estimate_normals, fpfh_descriptors)
 from featnet_jax.evaluation.cluster_validation import TABLE1_RADIUS, ClusterValidation
+from featnet_jax.evaluation.fpr import fpr95
 from featnet_jax.features import Features, valid_rows
 from featnet_jax.geometry import random_yaw_transform, rre_deg, rte
 from featnet_jax.registration import register_features
@@ -299,10 +300,6 @@ def evaluate_descriptors(dataset, variables: Any, config: FeatNetConfig = FeatNe
     Returns ``{method: {"fpr95", "num_pairs", "num_matching", "distances" (P,) float64,
     "labels" (P,) bool}}`` with Euclidean descriptor distances.
     """
-    from tqdm import tqdm
-
-    from featnet_jax.evaluation.fpr import fpr95
-
     unknown = [m for m in methods if m not in ("ours", "fpfh")]
     if unknown:
         raise ValueError(f"unknown descriptor {unknown[0]!r}; choose from ours, fpfh")

@@ -1,0 +1,71 @@
+"""featnet_jax.preparation: the steps of a cloud's preparation, VoxelGrid, the local frame's
+origin and transforms between the local frames and the caller's."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from featnet_jax import preparation
+from featnet_jax.errors import PointCloudError
+from featnet_jax.preparation import Preparation
+
+
+def test_prepare_steps_and_as_given():
+    pts = np.random.default_rng(0).uniform(-20, 20, (3000, 3)).astype(np.float32)
+    c = preparation.prepare(pts, np.random.default_rng(0), Preparation(voxel_size=0.0))
+    np.testing.assert_array_equal(c.points, pts)           # no step: the cloud as given
+    assert c.steps == (("input", 3000),) and not c.origin.any()
+    c = preparation.prepare(pts, np.random.default_rng(0),
+                            Preparation(max_range=15.0, voxel_size=2.0, num_points=500))
+    names = [k for k, _ in c.steps]
+    assert names == ["input", "range_crop", "voxel_grid", "random_subset"]
+    counts = dict(c.steps)
+    assert counts["range_crop"] == int(np.sum(np.linalg.norm(pts, axis=1) <= 15.0))
+    assert counts["random_subset"] == 500 == len(c.points) < counts["voxel_grid"]
+    assert np.linalg.norm(c.points, axis=1).max() <= 15.0 + 1e-4
+    with pytest.raises(PointCloudError, match="--max_range"):
+        preparation.prepare(pts + 100, np.random.default_rng(0), Preparation(max_range=1))
+    with pytest.raises(PointCloudError, match="must be >= 0"):
+        Preparation(voxel_size=-1)
+
+
+def test_voxel_grid_is_the_mean_per_voxel():
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-3, 3, (5000, 3))
+    v = preparation.voxel_grid(pts, 0.7)
+    keys = {}
+    for p in pts:
+        keys.setdefault(tuple(np.floor(p / 0.7).astype(int)), []).append(p)
+    expect = np.array([np.mean(keys[k], axis=0) for k in sorted(keys)])
+    np.testing.assert_allclose(v, expect, atol=1e-12)
+
+
+def test_origin_is_rounded_bbox_centre():
+    pts = np.array([[1e6 + 3.0, -4e5, 10.0], [1e6 + 40.0, -4e5 + 7.0, 12.0]])
+    np.testing.assert_array_equal(preparation.cloud_origin(pts), [1e6, -4e5, 0.0])
+    assert not preparation.cloud_origin(pts - pts.mean(0)).any()
+    T = np.eye(4)
+    T[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    o_s, o_t = np.array([1e6, 0.0, 0.0]), np.array([2e6, 5e5, 0.0])
+    G = preparation.from_local(T, o_s, o_t)
+    x = np.array([0.5, -0.25, 2.0])
+    np.testing.assert_allclose(G[:3, :3] @ (x + o_s) + G[:3, 3],
+                               T[:3, :3] @ x + T[:3, 3] + o_t, atol=1e-9)
+    np.testing.assert_allclose(preparation.to_local(G, o_s, o_t), T, atol=1e-9)
+
+
+def test_voxel_grid_skipped_for_a_cloud_already_at_its_spacing():
+    """A cloud with about one point per 0.2 m voxel (as the paper's test clouds) is used as given;
+    a raw cloud several points per voxel is averaged."""
+    rng = np.random.default_rng(1)
+    lattice = np.stack(np.meshgrid(np.arange(40), np.arange(40), np.arange(3),
+                                   indexing="ij"), -1).reshape(-1, 3)
+    spaced = ((lattice + 0.5) * preparation.VOXEL_SIZE).astype(np.float32)   # one per voxel
+    c = preparation.prepare(spaced, rng, Preparation(num_points=0))
+    assert c.steps[-1] == ("voxel_grid_skipped", len(spaced))
+    np.testing.assert_array_equal(c.points, spaced)
+    raw = np.repeat(spaced, 4, axis=0) + rng.normal(0, 0.02, (4 * len(spaced), 3))
+    c = preparation.prepare(raw, rng, Preparation(num_points=0))
+    assert c.steps[-1][0] == "voxel_grid"
+    assert c.steps[-1][1] < preparation.ALREADY_VOXELISED_SHARE * len(raw)
