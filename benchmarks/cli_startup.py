@@ -15,10 +15,11 @@ as start-up rather than as a stage.
 
 Where the rest goes, each part in fresh processes ``--runs`` times: the bare interpreter;
 importing the command (wall, and ``-X importtime``'s inclusive time of its heavy packages); the
-simulator's import that --demo adds (Open3D, scipy.signal, the rest); the first JAX computation
-(import, backend start, one small compiled call); the interpreter's shutdown after the command's
-imports (with the imported objects left to the cyclic garbage collector, and frozen out of it:
-``gc.freeze``). Prints a readable report; the last line is one JSON object of the figures.
+simulator's import that --demo adds (Open3D, then the rest, and whether scipy.signal is among
+it); the first JAX computation (import, backend start, one small compiled call); the
+interpreter's shutdown after the command's imports (with the imported objects left to the cyclic
+garbage collector, and frozen out of it: ``gc.freeze``). Prints a readable report; the last line
+is one JSON object of the figures.
 """
 from __future__ import annotations
 
@@ -56,15 +57,13 @@ jax.jit(lambda x: x + 1)(jnp.ones(3)).block_until_ready()
 print(t1 - t0, time.perf_counter() - t1)
 """
 SIM_IMPORT = """
-import time
+import sys, time
 import experiments.register
 t0 = time.perf_counter()
 import open3d
 t1 = time.perf_counter()
-import scipy.signal
-t2 = time.perf_counter()
 import featnet_jax.sim.demo
-print(t1 - t0, t2 - t1, time.perf_counter() - t2)
+print(t1 - t0, time.perf_counter() - t1, int("scipy.signal" in sys.modules))
 """
 # the stamp is registered before the imports, so that it runs after every other exit handler
 SHUTDOWN = """
@@ -176,8 +175,8 @@ def startup_parts(runs: int) -> dict:
                                   for k in sorted(set().union(*packages))},
             "jax_import_s": median(jax_import), "jax_first_call_s": median(jax_first),
             "sim_import_s": {"open3d": median([s[0] for s in sim]),
-                             "scipy.signal": median([s[1] for s in sim]),
-                             "rest": median([s[2] for s in sim])},
+                             "rest": median([s[1] for s in sim])},
+            "sim_imports_scipy_signal": bool(sim[0][2]),
             "shutdown_s": median(down), "shutdown_frozen_s": median(down_frozen)}
 
 
@@ -234,8 +233,8 @@ def main() -> None:
     sim = parts["sim_import_s"]
     print(f"  JAX alone: import {parts['jax_import_s']:.2f} s, then the first compiled call "
           f"{parts['jax_first_call_s']:.2f} s (backend start + compile)")
-    print(f"  --demo's simulator import: Open3D {sim['open3d']:.2f} s, scipy.signal "
-          f"{sim['scipy.signal']:.2f} s, the rest {sim['rest']:.2f} s")
+    print(f"  --demo's simulator import: Open3D {sim['open3d']:.2f} s, the rest {sim['rest']:.2f} s"
+          f" ({'with' if parts['sim_imports_scipy_signal'] else 'without'} scipy.signal)")
     print(f"  interpreter shutdown after the command's imports: {parts['shutdown_s']:.2f} s "
           f"({parts['shutdown_frozen_s']:.2f} s with the imported objects frozen: gc.freeze)")
     print_json({"commands": summaries, "startup": parts, "runs": args.runs,

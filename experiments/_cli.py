@@ -1,6 +1,7 @@
 """Shared helpers of the command-line entry points."""
 from __future__ import annotations
 
+import gc
 import hashlib
 import os
 import platform
@@ -103,6 +104,9 @@ def run_main(main: Callable[[list[str]], int | None], resume: str = "") -> None:
     before any JAX computation)."""
 
     def wrapped(argv: list[str]) -> int | None:
+        # the imported modules' objects live until exit: frozen, the cyclic collector no longer
+        # walks them in each full collection nor at interpreter shutdown (benchmarks/cli_startup.py)
+        gc.freeze()
         try:
             if flags.FLAGS.retain_freed_memory:
                 allocator.retain_freed_memory()

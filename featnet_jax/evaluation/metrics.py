@@ -9,7 +9,6 @@ import math
 from typing import Any, Iterable, Mapping
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from featnet_jax.geometry import transform_points
 
@@ -60,6 +59,8 @@ def overlap_mask(keypoints1: np.ndarray, points2: np.ndarray, T_2to1: np.ndarray
     Returns:
       (M1,) bool.
     """
+    from scipy.spatial import cKDTree  # lazy: scipy.spatial costs register 0.5 s of start-up
+
     keypoints1 = np.asarray(keypoints1, np.float64).reshape(-1, 3)
     if len(keypoints1) == 0 or len(points2) == 0:
         return np.zeros(len(keypoints1), bool)

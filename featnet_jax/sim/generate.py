@@ -23,7 +23,6 @@ import sys
 import time
 
 import numpy as np
-from scipy.signal import lfilter
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
@@ -38,6 +37,8 @@ from featnet_jax.sim.trajectory import make_drive
 from featnet_jax.sim.world import World, build_world
 
 VERSION = 2
+#: Pole of the AR(1) INS pose error of the line scans (mean-reverting over ~100 lines).
+INS_ERROR_POLE = 0.99
 MARGIN = 60.0           # road before/after the drivable route, m
 WORLD_OFFSET = 10000.0  # worlds are placed 10 km apart in the (GPS) coordinates of the index files
 TEST_POINTS = 16384     # test clouds are downsampled to this many points (paper protocol)
@@ -67,6 +68,18 @@ def _offset(w: int) -> np.ndarray:
     return np.array([WORLD_OFFSET * w, 0.0, 0.0])
 
 
+def ar1(x: np.ndarray, pole: float) -> np.ndarray:
+    """AR(1) recursion along axis 0, ``y[n] = x[n] + pole * y[n - 1]`` (``y[-1] = 0``): bit for bit
+    ``scipy.signal.lfilter([1], [1, -pole], x, axis=0)``, without scipy.signal's import (about
+    1 s, most of ``register --demo``'s simulator import: benchmarks/cli_startup.py)."""
+    y = np.empty_like(x)
+    acc = np.zeros(x.shape[1:], x.dtype)
+    for n in range(len(x)):
+        acc = x[n] + pole * acc
+        y[n] = acc
+    return y
+
+
 def scan_stream(world: World, rng: np.random.Generator, s0: float, s1: float
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Push-broom line scans of one traversal of ``world`` from route distance ``s0`` to ``s1``
@@ -75,7 +88,7 @@ def scan_stream(world: World, rng: np.random.Generator, s0: float, s1: float
     drive = make_drive(world, rng, s0, s1, PushBroom.rate_hz)
     pts, org, line = PushBroom().scan(scene, drive.poses, drive.speed, rng)
     # INS error: the line scans are placed with slightly wrong (mean-reverting AR(1)) poses
-    err = lfilter([1.0], [1.0, -0.99], rng.normal(0, [0.004, 0.004, 0.002, 4e-5], size=(len(drive.s), 4)), axis=0)
+    err = ar1(rng.normal(0, [0.004, 0.004, 0.002, 4e-5], size=(len(drive.s), 4)), INS_ERROR_POLE)
     e = err[line]
     c = drive.poses[line, :3, 3]
     cy, sy = np.cos(e[:, 3]), np.sin(e[:, 3])
