@@ -17,7 +17,8 @@ learned orientation. Only what the loss itself needs differs:
   on clusters at the same world location; the detector then learns from the pose-supervised
   matchability term (``detector_loss="match"``), since the pose term alone gives it no gradient.
 
-Schedule scaled to a 2-core CPU (~1-2 steps/s for K = 256): 200 pretrain + 800 full steps, Adam
+Schedule scaled to a 2-core CPU (issue 21's probe: ~2 steps/s for K = 256 on an idle machine;
+0.3-0.5 steps/s measured here with other jobs running): 200 pretrain + 800 full steps, Adam
 1e-3 with cosine decay to 5 % (the paper's constant 1e-5 was tuned for ~250k steps on a GPU;
 configs/synthetic.py records that it needed ~100x more steps here), validation FPR@95 every 100 steps on 1,000 cluster pairs.
 """

@@ -76,20 +76,26 @@ from featnet_jax.train_loop import make_pipeline
 from featnet_jax.train_config import phase_steps
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("data_dir", None, "the simulator's dataset (train/ with poses.txt)",
-                    required=True)
-flags.DEFINE_string("run", None, "the training run folder (config.json, checkpoints/)",
-                    required=True)
-flags.DEFINE_string("output_dir", None, "folder for diagnose_weak.json", required=True)
-flags.DEFINE_integer("overlap_pairs", 300, "anchor-positive pairs for the overlap figures")
-flags.DEFINE_integer("style_triplets", 40, "triplets for the descriptor-distance figures")
-flags.DEFINE_integer("min_correspondence_points", 32,
-                     "points of the same surface a positive's ball needs for a true "
-                     "correspondence")
-flags.DEFINE_bool("models", True, "also the checkpoint figures (3 style, 4); False: data only")
-flags.DEFINE_bool("fpfh", False, "also FPFH's FPR@95 on the same validation pairs (~0.1 s a "
-                  "cluster here: 3-4 min for 1,000 pairs)")
-flags.DEFINE_integer("seed", 0, "seed of the samples")
+
+
+def define_flags() -> None:
+    """This program's flags, defined only when it runs as one (``__main__``): the tests
+    import its figures' functions beside other entry points whose flags share names."""
+    flags.DEFINE_string("data_dir", None, "the simulator's dataset (train/ with poses.txt)",
+                        required=True)
+    flags.DEFINE_string("run", None, "the training run folder (config.json, checkpoints/)",
+                        required=True)
+    flags.DEFINE_string("output_dir", None, "folder for diagnose_weak.json", required=True)
+    flags.DEFINE_integer("overlap_pairs", 300, "anchor-positive pairs for the overlap figures")
+    flags.DEFINE_integer("style_triplets", 40, "triplets for the descriptor-distance figures")
+    flags.DEFINE_integer("min_correspondence_points", 32,
+                         "points of the same surface a positive's ball needs for a true "
+                         "correspondence")
+    flags.DEFINE_bool("models", True, "also the checkpoint figures (3 style, 4); False: data only")
+    flags.DEFINE_bool("fpfh", False, "also FPFH's FPR@95 on the same validation pairs (~0.1 s a "
+                      "cluster here: 3-4 min for 1,000 pairs)")
+    flags.DEFINE_integer("seed", 0, "seed of the samples")
+
 
 #: Distances of the overlap figures, metres: an anchor point "has a partner" within these.
 OVERLAP_DISTANCES = (0.5, 1.0)
@@ -722,4 +728,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    define_flags()
     run_main(main)

@@ -35,6 +35,7 @@ SUGGESTION_TARGETS = {
     "featnet_jax/datasets/validation_source.py": ("train",),
     "featnet_jax/pipeline.py": ("register", "extract", "visualize"),
     "featnet_jax/preparation.py": ("register", "extract", "visualize"),  # issue 18: one for all
+    "featnet_jax/pretrained.py": ("register", "evaluate", "extract", "visualize"),
     "featnet_jax/sharding.py": ("train",),
     "featnet_jax/sim/completion.py": ("make_synthetic",),
     "featnet_jax/sim/generate.py": ("make_synthetic",),
