@@ -21,9 +21,9 @@ Examples:
   python -m experiments.evaluate --dataset=oxford --data_dir=/data/oxford \\
       --output_dir=out/oxford --methods=ours,iss_fpfh --max_pairs=100
 
-  # The real Oxford example pair, 30 random-yaw trials
+  # The real Oxford example pair (example_data/ of the original 3DFeat-Net repository), 30 trials
   python -m experiments.evaluate --dataset=example \\
-      --data_dir=../shared/data/3dfeatnet_example --output_dir=out/example --trials=30
+      --data_dir=example_data --output_dir=out/example --trials=30
 
   # KITTI (layout written by experiments.prepare_kitti)
   python -m experiments.evaluate --dataset=kitti --data_dir=data/kitti_test --output_dir=out/kitti

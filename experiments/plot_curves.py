@@ -15,6 +15,7 @@ from __future__ import annotations
 from absl import app, flags
 
 from experiments._cli import run_main
+from featnet_jax.errors import UserError
 from featnet_jax.evaluation.plots import plot_validation_curves, read_validation_curve
 
 FLAGS = flags.FLAGS
@@ -30,12 +31,18 @@ def main(argv):
     labels = FLAGS.labels or [r.rstrip("/").split("/")[-1] for r in FLAGS.runs]
     if len(labels) != len(FLAGS.runs):
         raise app.UsageError(f"--labels has {len(labels)} entries for {len(FLAGS.runs)} runs")
-    curves = {label: read_validation_curve(run, FLAGS.metric)
-              for label, run in zip(labels, FLAGS.runs)}
+    try:
+        curves = {label: read_validation_curve(run, FLAGS.metric)
+                  for label, run in zip(labels, FLAGS.runs)}
+    except FileNotFoundError as e:
+        raise UserError(str(e)) from None
     references = {}
     for ref in FLAGS.reference:
         value, _, label = ref.partition(":")
-        references[label or value] = float(value)
+        try:
+            references[label or value] = float(value)
+        except ValueError:
+            raise UserError(f"--reference={ref!r}: expected VALUE:LABEL, e.g. 0.573:FPFH") from None
     plot_validation_curves(curves, FLAGS.out, metric=FLAGS.metric, references=references)
     for label, (steps, values, _) in curves.items():
         last = f"{values[-1]:.4f} at step {steps[-1]}" if len(steps) else "no validation yet"

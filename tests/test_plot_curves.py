@@ -4,6 +4,7 @@ import json
 import numpy as np
 import pytest
 
+from _cli import run_cli
 from featnet_jax.evaluation.plots import plot_validation_curves, read_validation_curve
 
 
@@ -44,3 +45,9 @@ def test_missing_run_folder_names_it(tmp_path):
 
     with pytest.raises(FileNotFoundError, match="no metrics.jsonl"):
         read_validation_curve(tmp_path / "nothing")
+
+
+def test_plot_curves_cli_names_a_missing_run(tmp_path):
+    r = run_cli("plot_curves", f"--runs={tmp_path / 'nothing'}", f"--out={tmp_path / 'c.png'}")
+    assert r.returncode == 2, r.stderr
+    assert "no metrics.jsonl" in r.stderr and "Traceback" not in r.stderr

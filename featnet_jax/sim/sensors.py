@@ -199,8 +199,27 @@ def remount(sensor, mount: Mount):
                                mount_roll_deg=mount.roll_deg)
 
 
+class DetectsReturns:
+    """:meth:`returns` (:func:`detect_returns`) from a sensor's fields ``max_range``, ``noise_std``,
+    ``remission_range``, ``min_range`` and ``dropout`` (every sensor of the registry)."""
+
+    def returns(self, rng: np.random.Generator, t: np.ndarray, cos: np.ndarray, mat: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+        return detect_returns(rng, t, cos, mat, self.max_range, self.noise_std, self.remission_range,
+                              self.min_range, self.dropout)
+
+
+class MastMounted(DetectsReturns):
+    """A sensor on the platform's vertical axis (spinning, rosette, terrestrial): :attr:`mount`
+    from its fields ``mount_z`` (metres), ``mount_pitch_deg`` and ``mount_roll_deg``."""
+
+    @property
+    def mount(self) -> Mount:
+        return Mount((0.0, 0.0, self.mount_z), self.mount_pitch_deg, self.mount_roll_deg)
+
+
 @dataclasses.dataclass(frozen=True)
-class PushBroom:
+class PushBroom(DetectsReturns):
     """SICK LMS-151 (datasheet: 270 deg field, 0.5 deg steps at 50 Hz, 18 m at 10 % remission,
     50 m max) as on the Oxford RobotCar; its scan plane is the sensor's y-z plane (ray 0 down),
     mounted pitched by ``pitch_deg`` from horizontal (:attr:`mount`)."""
@@ -223,11 +242,6 @@ class PushBroom:
         """One line ``(541, 3)`` in the sensor frame (y-z plane, from -135 deg right of down)."""
         th = np.radians(np.arange(-self.fov_deg / 2, self.fov_deg / 2 + 1e-6, self.step_deg))
         return np.c_[np.zeros_like(th), np.sin(th), -np.cos(th)]
-
-    def returns(self, rng: np.random.Generator, t: np.ndarray, cos: np.ndarray, mat: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray]:
-        return detect_returns(rng, t, cos, mat, self.max_range, self.noise_std, self.remission_range,
-                              self.min_range, self.dropout)
 
     def beam_dirs(self) -> np.ndarray:
         """Beam directions ``(541, 3)`` in the vehicle frame."""
@@ -264,7 +278,7 @@ class PushBroom:
 
 
 @dataclasses.dataclass(frozen=True)
-class Spinning:
+class Spinning(MastMounted):
     """A spinning multi-beam Lidar: ``n_beams`` elevations evenly spaced from ``elev_max_deg`` to
     ``elev_min_deg``, one revolution in ``az_step_deg`` steps; the defaults are the HDL-64E as in
     KITTI (64 beams, +2 to -24.9 deg, 0.1728 deg at 10 Hz, 120 m, 50 m at 10 % remission, 1.73 m
@@ -283,10 +297,6 @@ class Spinning:
     mount_pitch_deg: float = 0.0
     mount_roll_deg: float = 0.0
 
-    @property
-    def mount(self) -> Mount:
-        return Mount((0.0, 0.0, self.mount_z), self.mount_pitch_deg, self.mount_roll_deg)
-
     def beam_dirs(self) -> np.ndarray:
         """One revolution ``(n_beams * columns, 3)``, beam-major, sensor frame."""
         el = np.radians(np.linspace(self.elev_max_deg, self.elev_min_deg, self.n_beams))
@@ -297,11 +307,6 @@ class Spinning:
     def pattern(self, rng: np.random.Generator | None = None) -> np.ndarray:
         """:meth:`beam_dirs` (the pattern repeats every revolution: ``rng`` is not used)."""
         return self.beam_dirs()
-
-    def returns(self, rng: np.random.Generator, t: np.ndarray, cos: np.ndarray, mat: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray]:
-        return detect_returns(rng, t, cos, mat, self.max_range, self.noise_std, self.remission_range,
-                              self.min_range, self.dropout)
 
     def scan(self, scene: Scene, pose: np.ndarray, rng: np.random.Generator):
         """One revolution at vehicle ``pose (4,4)`` -> ``(points (M,3) sensor frame, reflectance (M,))``."""

@@ -10,7 +10,7 @@ import dataclasses
 
 import numpy as np
 
-from featnet_jax.sim.sensors import DROPOUT, Mount, detect_returns
+from featnet_jax.sim.sensors import DROPOUT, MastMounted
 
 #: Rotation rates of the two prisms, Hz: opposite senses, incommensurate (no repeat in seconds).
 PRISM_HZ = (121.7, -73.35)
@@ -19,7 +19,7 @@ PHASE_SPAN = 1000.0
 
 
 @dataclasses.dataclass(frozen=True)
-class Rosette:
+class Rosette(MastMounted):
     """Rosette of ``point_rate * integration_s`` rays about the sensor's x axis (forward).
 
     The deflection of two counter-rotating prisms adds two equal vectors of half the field's
@@ -39,10 +39,6 @@ class Rosette:
     mount_pitch_deg: float = 0.0
     mount_roll_deg: float = 0.0
 
-    @property
-    def mount(self) -> Mount:
-        return Mount((0.0, 0.0, self.mount_z), self.mount_pitch_deg, self.mount_roll_deg)
-
     def pattern(self, rng: np.random.Generator) -> np.ndarray:
         """``(round(point_rate * integration_s), 3)`` unit directions, sensor frame."""
         n = int(round(self.point_rate * self.integration_s))
@@ -54,11 +50,6 @@ class Rosette:
         theta = np.hypot(a, b)           # angle from the boresight
         phi = np.arctan2(b, a)
         return np.c_[np.cos(theta), np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi)]
-
-    def returns(self, rng: np.random.Generator, t: np.ndarray, cos: np.ndarray, mat: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray]:
-        return detect_returns(rng, t, cos, mat, self.max_range, self.noise_std, self.remission_range,
-                              self.min_range, self.dropout)
 
 
 LIVOX_MID40 = Rosette()

@@ -11,11 +11,11 @@ import dataclasses
 
 import numpy as np
 
-from featnet_jax.sim.sensors import DROPOUT, Mount, detect_returns
+from featnet_jax.sim.sensors import DROPOUT, MastMounted
 
 
 @dataclasses.dataclass(frozen=True)
-class Terrestrial:
+class Terrestrial(MastMounted):
     """Panorama: azimuths every ``step_deg`` over 360 deg, elevations every ``step_deg`` from
     ``90 - vertical_fov_deg / 2`` (-60 deg) to the zenith; the pattern is fixed (``rng`` unused).
     The default step of 0.1 deg casts about 5.4 million rays."""
@@ -30,21 +30,12 @@ class Terrestrial:
     mount_pitch_deg: float = 0.0
     mount_roll_deg: float = 0.0
 
-    @property
-    def mount(self) -> Mount:
-        return Mount((0.0, 0.0, self.mount_z), self.mount_pitch_deg, self.mount_roll_deg)
-
     def pattern(self, rng: np.random.Generator | None = None) -> np.ndarray:
         """``(elevations * azimuths, 3)`` unit directions, sensor frame, elevation-major."""
         el = np.radians(np.arange(90.0 - self.vertical_fov_deg / 2, 90.0 + 1e-9, self.step_deg))
         az = np.radians(np.arange(0.0, 360.0, self.step_deg))
         ee, aa = np.meshgrid(el, az, indexing="ij")
         return np.stack([np.cos(ee) * np.cos(aa), np.cos(ee) * np.sin(aa), np.sin(ee)], -1).reshape(-1, 3)
-
-    def returns(self, rng: np.random.Generator, t: np.ndarray, cos: np.ndarray, mat: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray]:
-        return detect_returns(rng, t, cos, mat, self.max_range, self.noise_std, self.remission_range,
-                              self.min_range, self.dropout)
 
 
 SURVEY_SCANNER = Terrestrial()
