@@ -153,3 +153,18 @@ def define_model_flags() -> None:
                       "weights' config: float32). bfloat16: mixed precision, detect_and_describe "
                       "~1.8x faster on CPUs with AVX512-BF16/AMX (BUILD_NOTES.md), slower "
                       "without them.")
+    flags.DEFINE_integer("detector_nsample", None, "Points per ball the detector sees (default "
+                         "from the weights' config: 0 = all 64); fewer is faster "
+                         "(README 'Speed').")
+    flags.DEFINE_integer("detector_stride", None, "Every k-th point is a detector centre and "
+                         "keypoint candidate (default from the weights' config: 1 = every "
+                         "point); larger is faster (README 'Speed').")
+
+
+def inference_config_from_flags(config):
+    """``config`` (the weights' FeatNetConfig) with the inference flags of
+    :func:`define_model_flags` applied (config.inference_config; UserError when out of range)."""
+    from featnet_jax.config import inference_config
+    f = flags.FLAGS
+    return inference_config(config, f.nms_radius, f.beta, f.max_keypoints, f.matmul_dtype,
+                            f.detector_nsample, f.detector_stride)

@@ -40,8 +40,8 @@ import warnings
 
 from absl import flags, logging
 
-from experiments._cli import define_model_flags, run_main
-from featnet_jax.config import FeatNetConfig, inference_config, ransac_config
+from experiments._cli import define_model_flags, inference_config_from_flags, run_main
+from featnet_jax.config import FeatNetConfig, ransac_config
 from featnet_jax.datasets import get_dataset
 from featnet_jax.errors import UserError
 from featnet_jax.evaluation import protocol, report
@@ -116,8 +116,7 @@ def main(argv):
         variables, config, wname = load_model(FLAGS.checkpoint, FLAGS.weights)
     else:
         variables, config, wname = None, FeatNetConfig(), None
-    config = inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
-                              FLAGS.matmul_dtype)
+    config = inference_config_from_flags(config)
     rcfg = ransac_config(FLAGS.ransac_threshold, FLAGS.ransac_max_iterations)
     settings = protocol.EvalSettings(num_points=FLAGS.num_points, rotate=FLAGS.rotate,
                                      trials=trials, seed=FLAGS.seed,
@@ -133,6 +132,8 @@ def main(argv):
                     "rotate": FLAGS.rotate, "match_direction": FLAGS.match_direction,
                     "nms_radius": config.nms_radius, "beta": config.beta,
                     "matmul_dtype": config.matmul_dtype,
+                    "detector_nsample": config.detector_nsample,
+                    "detector_stride": config.detector_stride,
                     "max_keypoints": config.max_keypoints, "ransac_threshold": rcfg.threshold,
                     "ransac_max_iterations": rcfg.max_iterations, "wall_s": wall}
     print(report.write_registration_report(FLAGS.output_dir, results, setting_dict))

@@ -26,10 +26,9 @@ import numpy as np
 from absl import flags, logging
 from tqdm import tqdm
 
-from experiments._cli import define_model_flags, run_main
+from experiments._cli import define_model_flags, inference_config_from_flags, run_main
 from experiments._preparation import (define_preparation_flags, describe_preparation,
                                       preparation_from_flags)
-from featnet_jax.config import inference_config
 from featnet_jax.datasets import GenericDataset
 from featnet_jax.errors import UserError
 from featnet_jax.inference import detect_and_describe
@@ -99,8 +98,7 @@ def main(argv):
         raise UserError("pass --data_dir (folder of clouds) and --output_dir")
     paths = list_clouds(FLAGS.data_dir)
     variables, config, wname = load_model(FLAGS.checkpoint, FLAGS.weights)
-    config = inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
-                              FLAGS.matmul_dtype)
+    config = inference_config_from_flags(config)
     os.makedirs(FLAGS.output_dir, exist_ok=True)
     print(f"{len(paths)} clouds, {len(jax.devices())} device(s) "
           f"({jax.devices()[0].platform}), weights: {wname}")

@@ -46,10 +46,10 @@ import numpy as np
 
 from absl import flags, logging
 
-from experiments._cli import define_model_flags, run_main
+from experiments._cli import define_model_flags, inference_config_from_flags, run_main
 from experiments._preparation import (define_preparation_flags, describe_preparation,
                                       describe_steps, local_origin_note, preparation_from_flags)
-from featnet_jax.config import inference_config, ransac_config
+from featnet_jax.config import ransac_config
 from featnet_jax.errors import UserError
 from featnet_jax.evaluation.metrics import SUCCESS_RRE, SUCCESS_RTE, is_success, json_safe
 from featnet_jax.geometry import rre_deg, rte
@@ -107,8 +107,7 @@ def main(argv):
 
     t0 = time.perf_counter()
     variables, config, weights_name = load_model(FLAGS.checkpoint, FLAGS.weights)
-    config = inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
-                              FLAGS.matmul_dtype)
+    config = inference_config_from_flags(config)
     rcfg = ransac_config(FLAGS.ransac_threshold, FLAGS.ransac_max_iterations)
     t_load = time.perf_counter() - t0
 

@@ -19,10 +19,9 @@ import warnings
 import numpy as np
 from absl import flags, logging
 
-from experiments._cli import define_model_flags, run_main
+from experiments._cli import define_model_flags, inference_config_from_flags, run_main
 from experiments._preparation import (define_preparation_flags, describe_preparation,
                                       describe_steps, local_origin_note, preparation_from_flags)
-from featnet_jax.config import inference_config
 from featnet_jax.errors import UserError
 from featnet_jax.evaluation.plots import plot_attention
 from featnet_jax.features import valid_rows
@@ -49,8 +48,7 @@ def main(argv):
     if not FLAGS.cloud:
         raise UserError("pass --cloud (a point cloud file)")
     variables, config, wname = load_model(FLAGS.checkpoint, FLAGS.weights)
-    config = inference_config(config, FLAGS.nms_radius, FLAGS.beta, FLAGS.max_keypoints,
-                              FLAGS.matmul_dtype)
+    config = inference_config_from_flags(config)
     preparation = preparation_from_flags()
     cloud = prepare(load_points(FLAGS.cloud, FLAGS.cols, config.min_points),
                     np.random.default_rng(FLAGS.seed), preparation, FLAGS.cloud)

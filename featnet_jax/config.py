@@ -72,6 +72,12 @@ class FeatNetConfig:
         "attention" (weighted by the detector's ``1 - exp(-attention)``, stop-gradient: with
         ``detector_loss="match"`` the probability that the cluster matches, so the descriptor
         is trained most where keypoints are detected, as the paper's attention-weighted loss).
+      detector_nsample: points per ball the detector sees at inference (0: ``nsample``); fewer
+        is proportionally less work, an even spread over the ball's ``nsample`` samples
+        (``inference.detector_samples``). Inference only (issue 20's speed trade-off).
+      detector_stride: every ``detector_stride``-th point of the cloud is a detector centre (and
+        a keypoint candidate) at inference (1: every point); keypoints then come from that
+        subset. Inference only.
       matmul_dtype: operand type of the per-point layers' matrix products: "float32" or
         "bfloat16" (mixed precision: operands rounded to bfloat16, products accumulated in
         float32, in the forward and the backward pass; parameters, BatchNorm and everything else
@@ -109,9 +115,15 @@ class FeatNetConfig:
     match_radius: float = 1.0
     match_weight: float = 1.0
     pose_weighting: str = "uniform"
+    detector_nsample: int = 0
+    detector_stride: int = 1
     matmul_dtype: str = "float32"
 
     def __post_init__(self):
+        if not 0 <= self.detector_nsample <= self.nsample or self.detector_stride < 1:
+            raise ValueError(f"need 0 <= detector_nsample <= nsample ({self.nsample}) and "
+                             f"detector_stride >= 1, got {self.detector_nsample}, "
+                             f"{self.detector_stride}")
         if self.detector_loss not in DETECTOR_LOSSES:
             raise ValueError(f"detector_loss must be one of {DETECTOR_LOSSES}, "
                              f"got {self.detector_loss!r}")
@@ -170,17 +182,20 @@ MIN_KEYPOINTS = 3
 
 def inference_config(config: FeatNetConfig, nms_radius: float | None = None,
                      beta: float | None = None, max_keypoints: int | None = None,
-                     matmul_dtype: str | None = None) -> FeatNetConfig:
+                     matmul_dtype: str | None = None, detector_nsample: int | None = None,
+                     detector_stride: int | None = None) -> FeatNetConfig:
     """``config`` with the given inference settings replaced (None keeps the config's value).
 
     Args:
       nms_radius: r_nms, metres (> 0). beta: attention threshold factor (>= 0).
       max_keypoints: M (>= :data:`MIN_KEYPOINTS`). matmul_dtype: one of ``MATMUL_DTYPES``.
+      detector_nsample, detector_stride: the detector's work (FeatNetConfig fields).
     Raises:
       UserError: a setting out of range, naming it.
     """
     kw = {k: v for k, v in dict(nms_radius=nms_radius, beta=beta, max_keypoints=max_keypoints,
-                                 matmul_dtype=matmul_dtype).items() if v is not None}
+                                 matmul_dtype=matmul_dtype, detector_nsample=detector_nsample,
+                                 detector_stride=detector_stride).items() if v is not None}
     if (kw.get("nms_radius", 1.0) <= 0 or kw.get("beta", 0.0) < 0
             or kw.get("max_keypoints", MIN_KEYPOINTS) < MIN_KEYPOINTS):
         raise UserError(f"invalid inference settings {kw}: need nms_radius > 0, beta >= 0, "

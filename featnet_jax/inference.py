@@ -27,7 +27,7 @@ from featnet_jax.grouping import ball_query, group_points
 from featnet_jax.model import FeatNet, detect_all_points
 from featnet_jax.suppression import nms
 
-__all__ = ["detect_and_describe", "detect", "bucket_size"]
+__all__ = ["detect_and_describe", "detect", "bucket_size", "detector_samples"]
 
 
 def _select(scores, keep, beta, m):
@@ -80,6 +80,29 @@ def _pad_copies(points, num_valid, radius):
     return jnp.where(valid[:, None], points, copies), valid
 
 
+def detector_samples(indices: jax.Array, counts: jax.Array, num: int) -> jax.Array:
+    """The ``num`` of each ball's samples the detector sees (``config.detector_nsample``).
+
+    Args:
+      indices: (C, ns) int32, balls from :func:`~featnet_jax.grouping.ball_query` (the first
+        ``counts`` entries distinct, then padding).
+      counts: (C,) int32 distinct samples per ball.
+      num: samples to keep (static); 0 or ``>= ns`` keeps ``indices`` as they are.
+
+    Returns:
+      (C, num) int32: a ball with more than ``num`` samples gives ``num`` spread evenly over
+      its samples (positions ``floor(j * count / num)``, not only the first ones, which lie
+      together in scan order); a smaller ball keeps all of its samples and its padding.
+    """
+    ns = indices.shape[1]
+    if num <= 0 or num >= ns:
+        return indices
+    j = jnp.arange(num, dtype=jnp.int32)[None, :]
+    c = counts[:, None]
+    pos = jnp.where(c > num, (j * c) // num, j)
+    return jnp.take_along_axis(indices, pos, axis=1)
+
+
 @functools.partial(jax.jit, static_argnames=("config",))
 def _detect_and_describe(variables, points, key, config: FeatNetConfig,
                          num_valid=None) -> Features:
@@ -93,19 +116,24 @@ def _detect_and_describe(variables, points, key, config: FeatNetConfig,
         mean = jnp.mean(points, axis=0)
     # centre the cloud: (p - c) / r is unchanged, the first layer's A(p) - A(c) loses less
     pc = points - mean
-    idx, counts = ball_query(pc, pc, config.radius, config.nsample, key,
+    # detector centres = keypoint candidates: every point, or every detector_stride-th
+    cand = jnp.arange(0, pc.shape[0], config.detector_stride, dtype=jnp.int32)
+    centres = pc[cand] if config.detector_stride > 1 else pc
+    idx, counts = ball_query(pc, centres, config.radius, config.nsample, key,
                              chunk_size=config.chunk_size, prune=True)
-    attention, orientation = detect_all_points(variables, pc, idx, config)
+    attention, orientation = detect_all_points(
+        variables, pc, detector_samples(idx, counts, config.detector_nsample), config,
+        cand if config.detector_stride > 1 else None)
     if valid is not None:
-        attention = jnp.where(valid, attention, -jnp.inf)
-    keep = nms(pc, attention, config.nms_radius, config.nms_neighbors)
+        attention = jnp.where(valid[cand], attention, -jnp.inf)
+    keep = nms(centres, attention, config.nms_radius, config.nms_neighbors)
     kp, scores, mask = _select(attention, keep, config.beta, config.max_keypoints)
-    local = group_points(pc, pc[kp], idx[kp], config.radius)
+    local = group_points(pc, centres[kp], idx[kp], config.radius)
     angles, desc = FeatNet(config).apply(variables, local, counts[kp], orientation[kp], False,
                                          config.use_rotation,
                                          method=FeatNet.orient_and_describe)
     m = mask[:, None]
-    return Features(keypoints=jnp.where(m, points[kp], 0.0),
+    return Features(keypoints=jnp.where(m, points[cand[kp]], 0.0),
                     descriptors=jnp.where(m, desc, 0.0),
                     scores=jnp.where(mask, scores, 0.0),
                     orientations=jnp.where(mask, angles, 0.0),
@@ -181,7 +209,8 @@ def detect_and_describe(variables: dict, points: ArrayLike, key: jax.Array | Non
 
 def detect(variables: dict, points: ArrayLike, key: jax.Array | None = None,
            config: FeatNetConfig = FeatNetConfig()) -> tuple[jax.Array, jax.Array]:
-    """Detector attention and orientation with every point as a centre (no NMS).
+    """Detector attention and orientation with every point as a centre (no NMS;
+    ``config.detector_nsample`` applies, ``detector_stride`` does not).
 
     Args/raises as :func:`detect_and_describe`. Returns attention (N,) >= 0 and orientation
     (N,) radians.
@@ -193,6 +222,7 @@ def detect(variables: dict, points: ArrayLike, key: jax.Array | None = None,
 @functools.partial(jax.jit, static_argnames=("config",))
 def _detect_jit(variables, points, key, config: FeatNetConfig):
     pc = points.astype(jnp.float32) - jnp.mean(points.astype(jnp.float32), axis=0)
-    idx, _ = ball_query(pc, pc, config.radius, config.nsample, key,
-                        chunk_size=config.chunk_size, prune=True)
-    return detect_all_points(variables, pc, idx, config)
+    idx, counts = ball_query(pc, pc, config.radius, config.nsample, key,
+                             chunk_size=config.chunk_size, prune=True)
+    return detect_all_points(variables, pc, detector_samples(idx, counts,
+                                                             config.detector_nsample), config)

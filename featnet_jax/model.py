@@ -373,8 +373,10 @@ _DETECTOR_TILE = 128  # centres per detector step (at most config.chunk_size)
 
 
 def detect_all_points(variables: dict, points: jax.Array, indices: jax.Array,
-                      config: FeatNetConfig) -> tuple[jax.Array, jax.Array]:
-    """Detector attention and orientation with every point of a cloud as a cluster centre.
+                      config: FeatNetConfig, centre_ids: jax.Array | None = None
+                      ) -> tuple[jax.Array, jax.Array]:
+    """Detector attention and orientation with every point of a cloud (or the points
+    ``centre_ids``) as a cluster centre.
 
     The function of :meth:`FeatNet.detect` (inference mode) on
     ``grouping.group_points(points, points, indices, config.radius)``, up to float rounding
@@ -391,14 +393,16 @@ def detect_all_points(variables: dict, points: jax.Array, indices: jax.Array,
       variables: ``{'params', 'batch_stats'}`` of :class:`FeatNet`.
       points: (N, 3) float32, metres; best centred on the cloud (``A(p) - A(c)`` then loses
         less to rounding; the result does not otherwise depend on the origin).
-      indices: (N, nsample) int32, the ball of every point
-        (``grouping.ball_query(points, points, config.radius, config.nsample)``).
+      indices: (C, ns) int32, the ball of every centre
+        (``grouping.ball_query(points, points[centre_ids], config.radius, ns)``).
       config: the model's :class:`FeatNetConfig`.
+      centre_ids: (C,) int32, the centres as indices into ``points``; None: every point
+        (C = N).
 
     Returns:
-      attention (N,) float32 >= 0 and orientation (N,) float32 radians.
+      attention (C,) float32 >= 0 and orientation (C,) float32 radians.
     """
-    n = points.shape[0]
+    n = points.shape[0] if centre_ids is None else centre_ids.shape[0]
     point, head, att, ori = _detector_layers(variables, config)
     w0 = point[0][0] * (1.0 / config.radius)                              # (3, c1)
     # first layer, affine in (p - c) / r: A(p) - A(c), with A(p) = p W0 / r (per coordinate)
@@ -410,6 +414,8 @@ def detect_all_points(variables: dict, points: jax.Array, indices: jax.Array,
     n_chunks = -(-n // c)
     pad = n_chunks * c - n
     ids = jnp.arange(n + pad, dtype=jnp.int32) % n
+    if centre_ids is not None:
+        ids = centre_ids[ids]
     idx_p = jnp.maximum(jnp.concatenate([indices, indices[:pad]]) if pad else indices, 0)
     fn = lambda a: _detector_chunk(table, a[0], a[1], point, head, att, ori,
                                    config.matmul_dtype)

@@ -174,3 +174,65 @@ def test_bad_input_errors(variables):
     bad[[3, 9]] = np.nan
     with pytest.raises(PointCloudError, match="2 of 200 points are NaN or Inf"):
         detect_and_describe(variables, bad, config=CFG)
+
+
+def _detector_samples_reference(idx, counts, num):
+    out = np.empty((len(idx), num), np.int64)
+    for i, (row, c) in enumerate(zip(idx, counts)):
+        pos = [j * c // num if c > num else j for j in range(num)]
+        out[i] = row[pos]
+    return out
+
+
+def test_detector_samples_spread_over_the_ball():
+    from featnet_jax.inference import detector_samples
+    rng = np.random.default_rng(3)
+    counts = np.array([32, 31, 9, 1, 0, 17], np.int32)
+    idx = np.stack([np.concatenate([rng.permutation(100)[:c], np.full(32 - c, -1 if c == 0
+                                                                       else 7)])
+                    for c in counts]).astype(np.int32)
+    for num in (8, 16):
+        ref = _detector_samples_reference(idx, counts, num)
+        got = jax.jit(detector_samples, static_argnums=2)(idx, counts, num)
+        np.testing.assert_array_equal(got, ref)
+        # a full ball gives distinct samples from all over it, not only its first num
+        row = set(np.asarray(got)[0].tolist())
+        assert len(row) == num and row & set(idx[0, num:].tolist())
+    batched = jax.vmap(detector_samples, in_axes=(0, 0, None))(idx[None], counts[None], 8)
+    np.testing.assert_array_equal(batched[0], _detector_samples_reference(idx, counts, 8))
+    assert detector_samples(idx, counts, 0) is idx
+
+
+@pytest.mark.parametrize("num, stride", [(16, 1), (0, 2), (16, 3)])
+def test_less_detector_work_matches_numpy_pipeline(variables, num, stride):
+    """detector_nsample / detector_stride: the same pipeline as an independent NumPy one with
+    the detector on every stride-th point and num evenly spread samples per ball."""
+    cfg = CFG.replace(detector_nsample=num, detector_stride=stride)
+    p = _cloud(0)
+    f = detect_and_describe(variables, p, config=cfg, pad=False)
+    pc = p - p.mean(axis=0)
+    cand = np.arange(0, len(p), stride)
+    idx, counts = (np.asarray(a) for a in ball_query(pc, pc[cand], CFG.radius, CFG.nsample))
+    idx_d = _detector_samples_reference(idx, counts, num) if num else idx
+    att, ori = (np.asarray(a) for a in FeatNet(CFG).apply(
+        variables, group_points(pc, pc[cand], jnp.asarray(idx_d), CFG.radius), False,
+        method=FeatNet.detect))
+    keep = nms_reference(p[cand], att, CFG.nms_radius, CFG.nms_neighbors)
+    sel = np.flatnonzero(keep & (att >= CFG.beta * att.max()))
+    sel = sel[np.argsort(-att[sel], kind="stable")][:CFG.max_keypoints]
+    nv = int(f.num_valid)
+    assert nv == len(sel)
+    np.testing.assert_array_equal(np.asarray(f.keypoints)[:nv], p[cand[sel]])
+    np.testing.assert_allclose(np.asarray(f.scores)[:nv], att[sel], rtol=1e-4, atol=1e-6)
+    # the descriptor still sees every sample of the keypoint's ball
+    g = group_points(pc, pc[cand[sel]], jnp.asarray(idx[sel]), CFG.radius,
+                     angles=jnp.asarray(np.asarray(f.orientations)[:nv]))
+    desc = FeatNet(CFG).apply(variables, g, False, method=FeatNet.describe)
+    np.testing.assert_allclose(np.asarray(f.descriptors)[:nv], desc, atol=2e-5)
+
+
+def test_detector_work_settings_checked():
+    with pytest.raises(ValueError, match="detector_nsample"):
+        CFG.replace(detector_nsample=CFG.nsample + 1)
+    with pytest.raises(ValueError, match="detector_stride"):
+        CFG.replace(detector_stride=0)
