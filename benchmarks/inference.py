@@ -65,10 +65,12 @@ def get_variables(config: FeatNetConfig, points: np.ndarray):
 
 
 def matmul_flops(n: int, config: FeatNetConfig) -> float:
-    """FLOPs of the matrix products: detector on n clusters, descriptor on M clusters."""
+    """FLOPs of the matrix products: detector on every ``detector_stride``-th of the n points
+    with ``detector_nsample`` samples (0: ``nsample``), descriptor on M clusters."""
     ns = config.nsample
+    n = -(-n // config.detector_stride)
     widths = (3,) + tuple(config.detector_mlp)
-    det = sum(a * b for a, b in zip(widths[:-1], widths[1:])) * ns
+    det = sum(a * b for a, b in zip(widths[:-1], widths[1:])) * (config.detector_nsample or ns)
     head = (config.detector_mlp[-1],) + tuple(config.detector_head)
     det += sum(a * b for a, b in zip(head[:-1], head[1:])) + config.detector_head[-1] * 3
     dw = (3,) + tuple(config.descriptor_mlp)
@@ -103,6 +105,10 @@ def main(argv=None) -> None:
     ap.add_argument("--chunk-size", type=int, default=FeatNetConfig().chunk_size)
     ap.add_argument("--dtypes", default="float32,bfloat16",
                     help="comma-separated matmul_dtype values to time, side by side")
+    ap.add_argument("--detector_work", default="32:1,0:2,32:2",
+                    help="comma-separated detector_nsample:detector_stride settings timed in "
+                         "float32 beside the default 0:1 (issue 20's less-work options); "
+                         "'' for none")
     _common.add_process_flags(ap)
     args = ap.parse_args(argv)
     settings = _common.use_process_flags(args)
@@ -127,6 +133,13 @@ def main(argv=None) -> None:
         rows[dt] = dict(t=t, peak=peak, layer_rate=layer_rate, num_valid=int(feats.num_valid),
                         compile_s=t["first_s"] - t["median_s"],
                         gflops=flops / t["median_s"] / 1e9)
+    work = {}
+    for item in [w for w in args.detector_work.split(",") if w]:
+        ds, st = (int(x) for x in item.split(":"))
+        cfg = config.replace(detector_nsample=ds, detector_stride=st)
+        t = _common.time_fn(lambda: detect_and_describe(variables, pts, config=cfg),
+                            runs=args.runs)
+        work[item] = dict(t=t, gflop=matmul_flops(len(points), cfg) / 1e9)
     o3d_s = None if args.no_open3d else time_open3d(points, max(3, args.runs // 2))
     load_after = _common.machine_load()["load1"]
 
@@ -148,6 +161,12 @@ def main(argv=None) -> None:
               f"that rate")
         if o3d_s is not None:
             print(f"    ratio ours / Open3D      {t['median_s'] / o3d_s:8.2f}")
+    for item, r in work.items():
+        base = rows.get("float32", {}).get("t", {}).get("median_s")
+        print(f"  float32, detector_nsample:detector_stride = {item} ({r['gflop']:.1f} GFLOP): "
+              f"median {r['t']['median_s']:.3f} s"
+              + (f", / default {r['t']['median_s'] / base:.2f}" if base else "")
+              + (f", / Open3D {r['t']['median_s'] / o3d_s:.2f}" if o3d_s else ""))
     if "float32" in rows and "bfloat16" in rows:
         print(f"  bfloat16 / float32 time  {rows['bfloat16']['t']['median_s'] / rows['float32']['t']['median_s']:8.2f}")
     if o3d_s is not None:
@@ -170,6 +189,10 @@ def main(argv=None) -> None:
             pre + "layer_gemm_gflops": round(r["layer_rate"], 1),
             pre + "floor_at_layer_rate_s": round(flops / 1e9 / r["layer_rate"], 3),
             pre + "num_valid": r["num_valid"]})
+    for item, r in work.items():
+        key = "work_" + item.replace(":", "_")
+        out[key + "_median_s"] = round(r["t"]["median_s"], 4)
+        out[key + "_ratio"] = None if o3d_s is None else round(r["t"]["median_s"] / o3d_s, 3)
     if "float32" in rows and "bfloat16" in rows:
         out["bf16_over_f32"] = round(rows["bfloat16"]["t"]["median_s"]
                                      / rows["float32"]["t"]["median_s"], 3)

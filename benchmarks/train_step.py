@@ -95,18 +95,19 @@ def layout_batches(dataset: str, data_dir: str, b: int, n: int):
 
 def compile_step(cfg: FeatNetConfig, mode: str, loss: str, batch, tiers=None) -> dict:
     """Compile one train step of ``cfg`` (``tiers``: clusters packed by occupancy): a ``run``
-    callable, compile_s, XLA's FLOP count."""
+    callable, compile_s, XLA's FLOP and byte counts (GFLOP, GB)."""
     state = create_train_state(jax.random.PRNGKey(0), cfg, optax.adam(1e-5))
     step = make_train_step(cfg, mode, loss, tiers=tiers)
     key = jax.random.PRNGKey(1)
     t0 = time.perf_counter()
     compiled = step.lower(state, batch, key).compile()
     compile_s = time.perf_counter() - t0
-    xla_gflop = float("nan")
+    xla_gflop = xla_gbytes = float("nan")
     try:
         ca = compiled.cost_analysis()
         ca = ca[0] if isinstance(ca, (list, tuple)) else ca
         xla_gflop = float(ca.get("flops", float("nan"))) / 1e9
+        xla_gbytes = float(ca.get("bytes accessed", float("nan"))) / 1e9
     except Exception:  # cost analysis is best effort
         pass
     holder = {"state": state}
@@ -115,7 +116,7 @@ def compile_step(cfg: FeatNetConfig, mode: str, loss: str, batch, tiers=None) ->
         holder["state"], m = compiled(holder["state"], batch, key)
         return m
 
-    return {"run": run, "compile_s": compile_s, "xla_gflop": xla_gflop}
+    return {"run": run, "compile_s": compile_s, "xla_gflop": xla_gflop, "xla_gbytes": xla_gbytes}
 
 
 def time_alternating(variants: dict[str, dict], runs: int) -> dict[str, dict]:

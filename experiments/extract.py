@@ -81,7 +81,7 @@ def extract_folder(paths, out_dir, variables, config, preparation=Preparation(),
             name = os.path.splitext(os.path.basename(p))[0] + ".bin"
             dst = os.path.join(out_dir, name)
             rows = features_array(f)
-            rows[:, :3] = np.asarray(rows[:, :3], np.float64) + cloud.origin   # file's frame
+            rows[:, :3] = cloud.to_caller(rows[:, :3])   # the file's frame (levelling undone)
             write_bin(dst, rows)
             written.append(dst)
         bar.update(len(group))

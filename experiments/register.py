@@ -48,7 +48,8 @@ from absl import flags, logging
 
 from experiments._cli import define_model_flags, inference_config_from_flags, run_main
 from experiments._preparation import (define_preparation_flags, describe_preparation,
-                                      describe_steps, local_origin_note, preparation_from_flags)
+                                      describe_steps, levelling_note, local_origin_note,
+                                      preparation_from_flags)
 from featnet_jax.config import ransac_config
 from featnet_jax.errors import UserError
 from featnet_jax.evaluation.metrics import SUCCESS_RRE, SUCCESS_RTE, is_success, json_safe
@@ -70,6 +71,8 @@ flags.DEFINE_float("ransac_threshold", 1.0, "RANSAC inlier threshold, metres.")
 flags.DEFINE_integer("ransac_max_iterations", 10_000, "RANSAC iteration cap.")
 flags.DEFINE_integer("seed", 0, "Seed of RANSAC (and of the demo pair).")
 define_preparation_flags()
+flags.DEFINE_string("gravity_tgt", None, "The target cloud's gravity vector gx,gy,gz in its own "
+                    "frame, when it differs from --gravity (e.g. two hand-held scans).")
 flags.DEFINE_string("output", None, "Write the result as JSON to this file.")
 flags.DEFINE_string("save_features", None, "Write each cloud's keypoints and descriptors to this "
                     "folder as float32 .bin rows 'x y z f_1 .. f_d'.")
@@ -104,6 +107,7 @@ def main(argv):
     if FLAGS.save_pair and not FLAGS.demo:
         raise UserError("--save_pair writes the demo pair: pass it with --demo")
     preparation = preparation_from_flags()
+    preparation_tgt = preparation_from_flags("gravity_tgt")
 
     t0 = time.perf_counter()
     variables, config, weights_name = load_model(FLAGS.checkpoint, FLAGS.weights)
@@ -130,7 +134,8 @@ def main(argv):
         src_name, tgt_name = FLAGS.src, FLAGS.tgt
 
     result = register(src, tgt, variables, config, rcfg, seed=FLAGS.seed, icp=FLAGS.icp,
-                      icp_distance=FLAGS.icp_distance, preparation=preparation)
+                      icp_distance=FLAGS.icp_distance, preparation=preparation,
+                      preparation_tgt=preparation_tgt)
     res = result.to_dict()
     res["weights"] = weights_name
     res["timing_s"]["load_weights"] = t_load
@@ -149,7 +154,7 @@ def main(argv):
     _print_summary(res, result, preparation)
     if FLAGS.save_features:
         # keypoints back in each file's own frame (float32 rows, as the original's files)
-        feats = [f._replace(keypoints=(f.keypoints + c.origin).astype(np.float32))
+        feats = [f._replace(keypoints=c.to_caller(f.keypoints).astype(np.float32))
                  for f, c in ((result.features_src, result.src),
                               (result.features_tgt, result.tgt))]
         paths = save_features(FLAGS.save_features, feats,
@@ -194,7 +199,8 @@ def _print_summary(res, result, preparation) -> None:
     print(f"  preparation ({t['prepare']:.2f} s): {describe_preparation(preparation)}")
     for side, cloud in (("source", result.src), ("target", result.tgt)):
         print(f"    {side} {res['src' if side == 'source' else 'tgt']}: "
-              f"{describe_steps(cloud.steps)}{local_origin_note(cloud)}")
+              f"{describe_steps(cloud.steps)}{local_origin_note(cloud)}"
+              f"{levelling_note(cloud)}")
     print(f"  source: {res['keypoints_src']} keypoints ({t['features_src']:.2f} s, includes JIT "
           f"compilation); target: {res['keypoints_tgt']} keypoints ({t['features_tgt']:.2f} s)")
     print(f"  putative matches (nearest descriptor): {res['putative_matches']}")

@@ -21,7 +21,8 @@ from absl import flags, logging
 
 from experiments._cli import define_model_flags, inference_config_from_flags, run_main
 from experiments._preparation import (define_preparation_flags, describe_preparation,
-                                      describe_steps, local_origin_note, preparation_from_flags)
+                                      describe_steps, levelling_note, local_origin_note,
+                                      preparation_from_flags)
 from featnet_jax.errors import UserError
 from featnet_jax.evaluation.plots import plot_attention
 from featnet_jax.features import valid_rows
@@ -53,7 +54,7 @@ def main(argv):
     cloud = prepare(load_points(FLAGS.cloud, FLAGS.cols, config.min_points),
                     np.random.default_rng(FLAGS.seed), preparation, FLAGS.cloud)
     print(f"preparation ({describe_preparation(preparation)}): {describe_steps(cloud.steps)}"
-          f"{local_origin_note(cloud)}")
+          f"{local_origin_note(cloud)}{levelling_note(cloud)}")
     points = cloud.points
     attention = point_attention(variables, points, config)
     kp, _ = valid_rows(extract_features(variables, points, config))

@@ -80,6 +80,11 @@ def _pad_copies(points, num_valid, radius):
     return jnp.where(valid[:, None], points, copies), valid
 
 
+#: centres per block of the pruned ball query with every point a centre (grouping.ball_query's
+#: default), and the smallest block used when only every detector_stride-th point is one
+_BALL_BLOCK, _MIN_BLOCK = 64, 8
+
+
 def detector_samples(indices: jax.Array, counts: jax.Array, num: int) -> jax.Array:
     """The ``num`` of each ball's samples the detector sees (``config.detector_nsample``).
 
@@ -119,8 +124,13 @@ def _detect_and_describe(variables, points, key, config: FeatNetConfig,
     # detector centres = keypoint candidates: every point, or every detector_stride-th
     cand = jnp.arange(0, pc.shape[0], config.detector_stride, dtype=jnp.int32)
     centres = pc[cand] if config.detector_stride > 1 else pc
+    # a block of every k-th point spans k times the x-range of one of every point and
+    # overflowed the candidate capacity on the real Oxford clouds at 64 // k (32 for k = 2: the
+    # slow dense fallback); 64 // (2k) did not
+    block = (_BALL_BLOCK if config.detector_stride == 1
+             else max(_MIN_BLOCK, _BALL_BLOCK // (2 * config.detector_stride)))
     idx, counts = ball_query(pc, centres, config.radius, config.nsample, key,
-                             chunk_size=config.chunk_size, prune=True)
+                             chunk_size=config.chunk_size, prune=True, block_size=block)
     attention, orientation = detect_all_points(
         variables, pc, detector_samples(idx, counts, config.detector_nsample), config,
         cand if config.detector_stride > 1 else None)

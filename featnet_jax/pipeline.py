@@ -5,7 +5,8 @@ The stages, each its own small function (paper Sec. 5.3; REFERENCE.md "Inference
 1. :func:`featnet_jax.preparation.prepare`: a cloud as the network was trained on it
    (:class:`~featnet_jax.preparation.Preparation`: optional range crop, VoxelGrid 0.2 m, seeded
    random subset of at most 16,384 points), moved to a local frame (a per-cloud origin
-   subtracted in float64) and cast to float32;
+   subtracted in float64; a tilted cloud levelled, :mod:`featnet_jax.levelling`) and cast to
+   float32;
 2. :func:`extract_features`: 3DFeat-Net keypoints and descriptors of one cloud
    (:func:`featnet_jax.inference.detect_and_describe`);
 3. :func:`estimate`: nearest-descriptor matching and RANSAC
@@ -74,7 +75,8 @@ class PairRegistration:
         origins, preparation steps).
       timing_s: seconds per stage: ``prepare``, ``features_src`` (includes JIT compilation),
         ``features_tgt``, ``ransac``, ``null`` (the chance consensus), and ``icp`` when run.
-      config, ransac_config, preparation, seed: the settings used.
+      config, ransac_config, preparation, seed: the settings used (``preparation``: the
+        source's, and the target's unless ``preparation_tgt``).
       transform_ransac: (4, 4) float64, RANSAC's transform (caller's frames).
       icp: ICP's outcome (both transforms scored, which was kept and why), or None when ICP was
         not run.
@@ -99,6 +101,7 @@ class PairRegistration:
     seed: int
     transform_ransac: np.ndarray
     icp: IcpOutcome | None = None
+    preparation_tgt: Preparation | None = None
 
     @property
     def points_src(self) -> np.ndarray:
@@ -114,7 +117,8 @@ class PairRegistration:
     def transform_local(self) -> np.ndarray:
         """(4, 4) float64 :attr:`transform` between the local frames (``points_src`` into
         ``points_tgt``)."""
-        return to_local(self.transform, self.src.origin, self.tgt.origin)
+        return to_local(self.transform, self.src.origin, self.tgt.origin, self.src.rotation,
+                        self.tgt.rotation)
 
     @property
     def keypoints_src(self) -> int:
@@ -136,8 +140,10 @@ class PairRegistration:
         """A JSON-able summary (what ``register --output`` writes): ``success``,
         ``failure_reason``, ``transform`` (4x4 list, caller's frames), keypoint / match /
         inlier counts, ``inlier_ratio``, ``ransac_iterations``, ``ransac_hit_cap``,
-        ``ransac_threshold``, ``preparation`` (each step's point count, the origins),
-        ``config`` (the settings), ``ransac`` (its transform), with ICP also ``ransac``'s
+        ``ransac_threshold``, ``preparation`` (each step's point count, the origins, each
+        cloud's levelling: :meth:`featnet_jax.levelling.Levelling.to_dict`, None when made
+        without), ``config`` (the settings; ``target_preparation`` when the target's
+        differ), ``ransac`` (its transform), with ICP also ``ransac``'s
         ``fitness`` / ``inlier_rmse`` and ``icp`` (``transform``, ``fitness``,
         ``inlier_rmse``, ``kept``, ``reason``), then ``timing_s``."""
         ev = self.evidence
@@ -151,22 +157,31 @@ class PairRegistration:
             "null_inliers": self.null_inliers, "inlier_excess": ev.inlier_excess,
             "preparation": {
                 "src": dict(self.src.steps), "tgt": dict(self.tgt.steps),
-                "origin_src": self.src.origin.tolist(), "origin_tgt": self.tgt.origin.tolist()},
+                "origin_src": self.src.origin.tolist(), "origin_tgt": self.tgt.origin.tolist(),
+                "levelling_src": _levelling_dict(self.src),
+                "levelling_tgt": _levelling_dict(self.tgt)},
             "config": {"nms_radius": self.config.nms_radius, "beta": self.config.beta,
                        "max_keypoints": self.config.max_keypoints, "seed": self.seed,
                        "ransac_max_iterations": self.ransac_config.max_iterations,
                        **dataclasses.asdict(self.preparation)},
             "ransac": {"transform": np.asarray(self.transform_ransac).tolist()},
         }
+        if self.preparation_tgt not in (None, self.preparation):
+            out["config"]["target_preparation"] = dataclasses.asdict(self.preparation_tgt)
         if self.icp is not None:
             o = self.icp
             out["ransac"].update(fitness=o.ransac.fitness, inlier_rmse=o.ransac.inlier_rmse)
             out["icp"] = {"transform": from_local(o.icp.transform, self.src.origin,
-                                                  self.tgt.origin).tolist(),
+                                                  self.tgt.origin, self.src.rotation,
+                                                  self.tgt.rotation).tolist(),
                           "fitness": o.icp.fitness, "inlier_rmse": o.icp.inlier_rmse,
                           "kept": o.kept, "reason": o.reason}
         out["timing_s"] = dict(self.timing_s)
         return out
+
+
+def _levelling_dict(cloud: PreparedCloud) -> dict[str, Any] | None:
+    return None if cloud.levelling is None else cloud.levelling.to_dict()
 
 
 # ------------------------------------------------------------------------------ stages
@@ -221,8 +236,8 @@ def registration_failure(f_src: Features, f_tgt: Features, result: RegistrationR
 
 def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetConfig,
              ransac_config: RansacConfig = RansacConfig(), seed: int = 0, icp: bool = False,
-             icp_distance: float = ICP_MAX_DISTANCE, preparation: Preparation = Preparation()
-             ) -> PairRegistration:
+             icp_distance: float = ICP_MAX_DISTANCE, preparation: Preparation = Preparation(),
+             preparation_tgt: Preparation | None = None) -> PairRegistration:
     """Register ``src`` into ``tgt``'s frame with 3DFeat-Net keypoints, descriptors and RANSAC.
 
     Args:
@@ -237,7 +252,11 @@ def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetCo
         (:func:`~featnet_jax.refinement.icp_refine`, local frames, float64) with
         correspondences within ``icp_distance`` metres; kept only when
         :func:`~featnet_jax.refinement.icp_decision` says it helps.
-      preparation: :class:`Preparation` (default: VoxelGrid 0.2 m, at most 16,384 points).
+      preparation: :class:`Preparation` (default: VoxelGrid 0.2 m, at most 16,384 points, a
+        cloud tilted by 5 deg or more levelled: ``level="auto"``); each cloud is levelled on
+        its own, and the transform composed back into the caller's frames,
+        ``T = A_tgt^-1 . T_levelled . A_src`` (:func:`~featnet_jax.preparation.from_local`).
+      preparation_tgt: the target's, when it differs (e.g. its own ``gravity``); None: the same.
     Returns:
       :class:`PairRegistration` (transform in the caller's frames, float64); a failure or an
       untrusted result is reported in it (``success`` False, ``failure``), not raised.
@@ -246,7 +265,8 @@ def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetCo
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     p_src = prepare(src, rng, preparation, "source")
-    p_tgt = prepare(tgt, rng, preparation, "target")
+    p_tgt = prepare(tgt, rng, preparation if preparation_tgt is None else preparation_tgt,
+                    "target")
     t1 = time.perf_counter()
     f_src = extract_features(variables, p_src.points, config)
     t2 = time.perf_counter()
@@ -270,14 +290,15 @@ def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetCo
         if outcome.kept:
             T_local = outcome.icp.transform
         timing["icp"] = time.perf_counter() - t4
+    frames = (p_src.origin, p_tgt.origin, p_src.rotation, p_tgt.rotation)
     return PairRegistration(
-        transform=from_local(T_local, p_src.origin, p_tgt.origin),
+        transform=from_local(T_local, *frames),
         success=failure is None, failure=failure, num_matches=int(res.num_matches),
         num_inliers=int(res.num_inliers), iterations=int(res.iterations), null_inliers=null,
         features_src=f_src, features_tgt=f_tgt, matches=matches, src=p_src, tgt=p_tgt,
         timing_s=timing, config=config, ransac_config=ransac_config, preparation=preparation,
-        seed=seed, transform_ransac=from_local(T_ransac, p_src.origin, p_tgt.origin),
-        icp=outcome)
+        seed=seed, transform_ransac=from_local(T_ransac, *frames), icp=outcome,
+        preparation_tgt=preparation_tgt)
 
 
 def point_attention(variables: Any, points: np.ndarray, config: FeatNetConfig) -> np.ndarray:

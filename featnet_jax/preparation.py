@@ -4,8 +4,10 @@
 :func:`load_points` reads a cloud file in float64; :func:`prepare` then runs the steps of
 :class:`Preparation` (paper Sec. 5.1: optional range crop, VoxelGrid 0.2 m, seeded random subset
 of at most 16,384 points), moves the cloud to a local frame (a per-cloud origin,
-:func:`cloud_origin`, subtracted in float64) and casts it to float32. :func:`from_local` /
-:func:`to_local` carry a transform between the local frames and the caller's.
+:func:`cloud_origin`, subtracted in float64, then the levelling rotation of
+:mod:`featnet_jax.levelling` when the cloud is tilted) and casts it to float32.
+:func:`from_local` / :func:`to_local` carry a transform between the local frames and the
+caller's.
 """
 from __future__ import annotations
 
@@ -15,8 +17,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from featnet_jax.errors import PointCloudError
+from featnet_jax.errors import PointCloudError, UserError
 from featnet_jax.io import clean_points, read_point_cloud
+from featnet_jax.levelling import (Levelling, check_gravity, ground_levelling,
+                                   levelling_from_gravity, not_levelled)
 
 #: VoxelGrid leaf size of the training and test clouds, metres (paper Sec. 5.1: Oxford and
 #: KITTI clouds are downsampled with a 0.2 m VoxelGrid filter).
@@ -33,6 +37,17 @@ ORIGIN_STEP = 1000.0
 #: is used as given: averaging it again on a grid of another origin moved its points enough to
 #: cost the real Oxford pair 142 -> 80 inliers and 1,921 -> 9,656 RANSAC iterations.
 ALREADY_VOXELISED_SHARE = 0.9
+#: ``Preparation.level``: ``"auto"`` levels a cloud whose ground plane is tilted by at least
+#: :data:`AUTO_MIN_TILT_DEG`, ``"ground"`` levels by the ground plane whatever its tilt,
+#: ``"off"`` never levels (featnet_jax/levelling.py).
+LEVEL_MODES = ("auto", "ground", "off")
+#: ``level="auto"`` levels only from this ground-plane tilt on, degrees. Gravity-aligned real
+#: street clouds have ground planes off level by more than 1 deg (the real Oxford example pair,
+#: INS frames: 0.8 and 1.9-2.7 deg, road camber and slope; the simulator's terrain: slopes up
+#: to 4 %, 2.3 deg), and the network was trained with small rotations of sigma 3.4 deg
+#: (datasets/pipeline.py): below this a cloud is as the training clouds were; hand-held and
+#: tilted Lidars (~10 deg) are above it.
+AUTO_MIN_TILT_DEG = 5.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,16 +59,44 @@ class Preparation:
         a raw scan), metres; 0: no crop.
       voxel_size: VoxelGrid leaf size, metres (points of a voxel averaged); 0: no VoxelGrid.
       num_points: then keep a seeded random subset of at most this many points; 0: all.
+      level: one of :data:`LEVEL_MODES`: ``"auto"`` (default) levels a cloud (rotates it so
+        that its z axis points up, :func:`featnet_jax.levelling.ground_levelling`) when its
+        ground plane is tilted by :data:`AUTO_MIN_TILT_DEG` or more; ``"ground"`` whatever the
+        tilt; ``"off"`` never. "auto" is the default because it leaves gravity-aligned clouds
+        as they are (the real Oxford pair and the demo pair register exactly as without it:
+        their ground planes are within 5 deg of level) and helps tilted ones, at ~0.1 s per
+        cloud: the demo pairs of seeds 0-2, each cloud tilted by 6, 10 and 20 deg about its
+        own random horizontal axis (seed 1 also by 15 and twice more by 20), gave as many or
+        more RANSAC inliers levelled than not in all 12 cases (46 -> 111 for seed 2 at 20
+        deg); of the 4 not trusted unlevelled (seed 1, 15-20 deg) 3 registered levelled within
+        the paper's bounds (the 4th was trusted levelled, wrongly: RRE 12 deg). Forcing
+        ``"ground"`` on the Oxford pair instead changes its result (142 -> 162 inliers, RRE
+        0.37 -> 0.65 deg): hence no levelling of small tilts by default.
+      gravity: ``(gx, gy, gz)``, the gravity vector in the cloud's own frame (pointing down,
+        any length; e.g. from an IMU), or None: the cloud is levelled by it
+        (:func:`featnet_jax.levelling.levelling_from_gravity`) instead of by its ground plane;
+        only with ``level="auto"``.
     """
 
     max_range: float = 0.0
     voxel_size: float = VOXEL_SIZE
     num_points: int = MAX_POINTS
+    level: str = "auto"
+    gravity: tuple[float, float, float] | None = None
 
     def __post_init__(self):
         if self.max_range < 0 or self.voxel_size < 0 or self.num_points < 0:
             raise PointCloudError(f"invalid preparation {self}: max_range, voxel_size and "
                                   f"num_points must be >= 0 (0 turns a step off)")
+        if self.level not in LEVEL_MODES:
+            raise UserError(f"invalid preparation level={self.level!r}: one of "
+                            f"{', '.join(LEVEL_MODES)}")
+        if self.gravity is not None:
+            g = tuple(float(v) for v in check_gravity(self.gravity, "gravity"))
+            object.__setattr__(self, "gravity", g)
+            if self.level != "auto":
+                raise UserError(f"gravity={g} levels the cloud by the given vector, "
+                                f"level={self.level!r} says otherwise: pass one of them")
 
 
 class PreparedCloud(NamedTuple):
@@ -63,29 +106,61 @@ class PreparedCloud(NamedTuple):
       points: (N, 3) float32, metres, in the local frame (``caller frame - origin``).
       origin: (3,) float64, metres: the local frame's origin in the caller's frame.
       steps: ``(step, points after it)`` for every step run, first ``("input", N_raw)``.
+      levelling: how the cloud was levelled (:class:`featnet_jax.levelling.Levelling`: its
+        ``rotation`` is the one applied, the identity when ``method == "none"``, with the
+        reason); None: made without levelling (as ``rotation`` the identity).
     """
 
     points: np.ndarray
     origin: np.ndarray
     steps: tuple[tuple[str, int], ...]
+    levelling: Levelling | None = None
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """(3, 3) float64: the rotation from the caller's frame (shifted by ``origin``) into
+        the local frame, ``points = rotation @ (p - origin)``; the identity when not levelled.
+        """
+        return np.eye(3) if self.levelling is None else self.levelling.rotation
+
+    def to_caller(self, points: np.ndarray) -> np.ndarray:
+        """Local-frame points ``(K, 3)`` (e.g. keypoints) in the caller's frame, ``(K, 3)``
+        float64 metres."""
+        return np.asarray(points, np.float64) @ self.rotation + self.origin
 
 
 # ------------------------------------------------------------------------------ frames
 
-def from_local(T_local: np.ndarray, origin_src: np.ndarray, origin_tgt: np.ndarray
+def from_local(T_local: np.ndarray, origin_src: np.ndarray, origin_tgt: np.ndarray,
+               rotation_src: np.ndarray | None = None, rotation_tgt: np.ndarray | None = None
                ) -> np.ndarray:
     """A transform between local frames ``(4, 4)`` as one between the caller's frames:
-    ``S_tgt^-1 . T_local . S_src`` with ``S_x`` the shift by ``-origin_x`` (float64)."""
+    ``A_tgt^-1 . T_local . A_src`` with ``A_x = L_x . S_x``, ``S_x`` the shift by
+    ``-origin_x`` and ``L_x`` the levelling rotation ``rotation_x (3, 3)`` (None: identity;
+    :attr:`PreparedCloud.rotation`), float64."""
     T = np.array(T_local, np.float64)
+    if rotation_src is not None or rotation_tgt is not None:
+        R_src = np.eye(3) if rotation_src is None else np.asarray(rotation_src, np.float64)
+        R_tgt = np.eye(3) if rotation_tgt is None else np.asarray(rotation_tgt, np.float64)
+        T[:3, :3] = R_tgt.T @ T[:3, :3] @ R_src
+        T[:3, 3] = R_tgt.T @ T[:3, 3]
     T[:3, 3] += np.asarray(origin_tgt, np.float64) - T[:3, :3] @ np.asarray(origin_src,
                                                                             np.float64)
     return T
 
 
-def to_local(T: np.ndarray, origin_src: np.ndarray, origin_tgt: np.ndarray) -> np.ndarray:
-    """The inverse of :func:`from_local`: a caller-frame transform between the local frames."""
-    return from_local(T, -np.asarray(origin_src, np.float64), -np.asarray(origin_tgt,
-                                                                          np.float64))
+def to_local(T: np.ndarray, origin_src: np.ndarray, origin_tgt: np.ndarray,
+             rotation_src: np.ndarray | None = None, rotation_tgt: np.ndarray | None = None
+             ) -> np.ndarray:
+    """The inverse of :func:`from_local`: a caller-frame transform between the local frames,
+    ``A_tgt . T . A_src^-1``."""
+    T_shifted = from_local(T, -np.asarray(origin_src, np.float64),
+                           -np.asarray(origin_tgt, np.float64))
+    if rotation_src is None and rotation_tgt is None:
+        return T_shifted
+    R_src = np.eye(3) if rotation_src is None else np.asarray(rotation_src, np.float64)
+    R_tgt = np.eye(3) if rotation_tgt is None else np.asarray(rotation_tgt, np.float64)
+    return from_local(T_shifted, np.zeros(3), np.zeros(3), R_src.T, R_tgt.T)
 
 
 # ------------------------------------------------------------------------------ steps
@@ -125,6 +200,25 @@ def voxel_grid(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return sums / counts[:, None]
 
 
+def levelling_of(points: np.ndarray, preparation: Preparation = Preparation()) -> Levelling:
+    """How :func:`prepare` levels ``points (N, 3)`` (float64 metres, local frame) under
+    ``preparation``: by its gravity vector when given; not at all with ``level="off"``; else by
+    the ground plane (:func:`featnet_jax.levelling.ground_levelling`), with ``"auto"`` only
+    from :data:`AUTO_MIN_TILT_DEG` on (below it ``method="none"``, the estimate's tilt kept)."""
+    if preparation.gravity is not None:
+        return levelling_from_gravity(preparation.gravity, "gravity")
+    if preparation.level == "off":
+        return not_levelled("levelling off")
+    estimate = ground_levelling(points)
+    if (preparation.level == "auto" and estimate.levelled
+            and estimate.tilt_deg < AUTO_MIN_TILT_DEG):
+        return not_levelled(f"ground plane tilted {estimate.tilt_deg:.2f} deg, below the "
+                            f"{AUTO_MIN_TILT_DEG:g} deg that level='auto' levels from",
+                            estimate.tilt_deg, estimate.normal, estimate.inlier_share,
+                            estimate.height)
+    return estimate
+
+
 def prepare(points: np.ndarray, rng: np.random.Generator,
             preparation: Preparation = Preparation(), name: str = "cloud") -> PreparedCloud:
     """A cloud as the network was trained on it (paper Sec. 5.1), in a local frame.
@@ -133,16 +227,18 @@ def prepare(points: np.ndarray, rng: np.random.Generator,
     subtracted in float64; points farther than ``preparation.max_range`` from the caller
     frame's origin are dropped; :func:`voxel_grid` with ``preparation.voxel_size`` (skipped
     when it would keep at least :data:`ALREADY_VOXELISED_SHARE` of the points: the cloud is
-    already at that spacing); a random subset of ``preparation.num_points`` points (in random
-    order, drawn by ``rng``) when there are more; then the cast to float32.
+    already at that spacing); the levelling of :func:`levelling_of` (a rotation about the
+    local origin, float64; its estimate draws from its own seeded generator, not ``rng``); a
+    random subset of ``preparation.num_points`` points (in random order, drawn by ``rng``)
+    when there are more; then the cast to float32.
 
     Args:
       points: (N, 3) float32 or float64, metres, in the caller's frame.
       rng: generator of the random subset.
       preparation: the settings. name: the cloud's name in messages.
     Returns:
-      :class:`PreparedCloud`; its ``points`` are ``points - origin`` (cast) when no step
-      changes the cloud.
+      :class:`PreparedCloud`; its ``points`` are ``rotation @ (points - origin)`` (cast), just
+      ``points - origin`` when no step changes the cloud.
     Raises:
       PointCloudError: no point is left after the range crop.
     """
@@ -163,7 +259,11 @@ def prepare(points: np.ndarray, rng: np.random.Generator,
             steps.append(("voxel_grid", len(local)))
         else:
             steps.append(("voxel_grid_skipped", len(local)))
+    levelling = levelling_of(np.asarray(local, np.float64), preparation)
+    if levelling.levelled:
+        local = np.asarray(local, np.float64) @ levelling.rotation.T
     if preparation.num_points and len(local) > preparation.num_points:
         local = local[rng.permutation(len(local))[:preparation.num_points]]
         steps.append(("random_subset", len(local)))
-    return PreparedCloud(np.ascontiguousarray(local, np.float32), origin, tuple(steps))
+    return PreparedCloud(np.ascontiguousarray(local, np.float32), origin, tuple(steps),
+                         levelling)

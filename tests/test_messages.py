@@ -31,6 +31,7 @@ SUGGESTION = re.compile(r"(?<![\w-])--(?:set[ =](?P<set>[a-z_][\w.]*)=|config\.(
 #: library modules whose messages suggest flags -> the entry points those flags belong to
 SUGGESTION_TARGETS = {
     "featnet_jax/bin_columns.py": ("register", "extract", "visualize"),
+    "experiments/_preparation.py": ("register", "extract", "visualize"),   # issue 19
     "featnet_jax/checkpointing.py": ("train",),
     "featnet_jax/datasets/validation_source.py": ("train",),
     "featnet_jax/pipeline.py": ("register", "extract", "visualize"),

@@ -415,3 +415,139 @@ def hedge(mb_leaves, rng, p0, p1, z0, height: float, width: float = 0.8, density
         R = np.array([[t[0], n[0]], [t[1], n[1]]])
         w = np.c_[v[:, :2] @ R.T + xy, v[:, 2] + z0 + height / 2]
         mb_leaves.add(w, tr.astype(np.int64))
+
+
+# --------------------------------------------------------------------------- scene catalogue
+# Indoor, garage and forest objects of ``sim/scenes/`` (the street objects above are unchanged).
+
+#: Door leaves and their frames: 0.9-1.0 m wide, 2.1 m high (common interior door size).
+DOOR_HEIGHT = 2.1
+
+
+def wall_with_openings(mb: MeshBuilder, p0, p1, z0: float, z1: float, openings=(),
+                       thickness: float = 0.2) -> None:
+    """A wall from ``p0`` to ``p1`` (xy, centre line) between heights ``z0`` and ``z1`` with
+    rectangular holes (doors, windows, gates).
+
+    ``openings``: ``(u0, u1, zb, zt)`` tuples, metres along the wall from ``p0`` and heights of
+    the hole's sill and lintel; holes must not overlap. The wall is pieces of boxes: full height
+    between the holes, below the sill and above the lintel of each hole.
+    """
+    seg = _segment(p0, p1, min_length=0.05)
+    if seg is None:
+        return
+    p0, t, n, L = seg
+    h = thickness / 2
+    u = 0.0
+    for u0, u1, zb, zt in sorted((max(0.0, a), min(L, b), zb, zt) for a, b, zb, zt in openings):
+        if u1 <= u0:
+            continue
+        if u0 > u:
+            frame_box(mb, p0, t, n, u, u0, -h, h, z0, z1)
+        if zb > z0:
+            frame_box(mb, p0, t, n, u0, u1, -h, h, z0, zb)
+        if zt < z1:
+            frame_box(mb, p0, t, n, u0, u1, -h, h, zt, z1)
+        u = max(u, u1)
+    if u < L:
+        frame_box(mb, p0, t, n, u, L, -h, h, z0, z1)
+
+
+def rack(mb: MeshBuilder, rng: np.random.Generator, origin, yaw: float, length: float,
+         depth: float, height: float, bay: float = 2.7, level: float = 1.5,
+         fill: float = 0.7) -> None:
+    """Pallet racking: the box ``[0, length] x [0, depth] x [z, z + height]`` of the frame whose
+    corner is ``origin (3,)`` (xy, floor z), ``length`` along ``yaw``, ``depth`` to its left.
+
+    Uprights every ``bay`` m (front and back), beams and decks every ``level`` m, goods (boxes)
+    on a share ``fill`` of the bay levels, including the floor level.
+    """
+    o = np.asarray(origin, dtype=np.float64)
+    t = np.array([np.cos(yaw), np.sin(yaw)])
+    n = np.array([-t[1], t[0]])
+    z = float(o[2])
+    fb = lambda *a: frame_box(mb, o[:2], t, n, *a)  # noqa: E731
+    nb = max(1, int(round(length / bay)))
+    b = length / nb
+    for k in range(nb + 1):
+        u = min(max(k * b, 0.05), length - 0.05)
+        for v in (0.05, depth - 0.05):
+            fb(u - 0.05, u + 0.05, v - 0.05, v + 0.05, z, z + height)
+    levels = np.arange(level, height - 0.3, level)
+    for zl in levels:
+        fb(0, length, 0, 0.08, z + zl - 0.12, z + zl)                 # front beam
+        fb(0, length, depth - 0.08, depth, z + zl - 0.12, z + zl)     # back beam
+        fb(0, length, 0.08, depth - 0.08, z + zl - 0.03, z + zl)      # deck
+    for k in range(nb):
+        for zl in np.r_[0.0, levels]:
+            if rng.random() >= fill:
+                continue
+            top = min(level - 0.2, height - zl - 0.1)
+            if top < 0.3:
+                continue
+            w, d = b * rng.uniform(0.6, 0.9), depth * rng.uniform(0.7, 0.95)
+            h = rng.uniform(0.3, top)
+            uc = k * b + b / 2 + rng.uniform(-1, 1) * (b - w) / 2 * 0.8
+            fb(uc - w / 2, uc + w / 2, (depth - d) / 2, (depth + d) / 2, z + zl, z + zl + h)
+
+
+def desk(mb: MeshBuilder, base, yaw: float, size=(1.6, 0.8, 0.75)) -> None:
+    """Desk or table standing on ``base (3,)`` (its centre on the floor): top, four legs."""
+    c = np.asarray(base, dtype=np.float64)
+    lx, ly, lz = size
+    box(mb, [c[0], c[1], c[2] + lz - 0.015], [lx, ly, 0.03], yaw)
+    t = np.array([np.cos(yaw), np.sin(yaw)])
+    n = np.array([-t[1], t[0]])
+    for su in (-1, 1):
+        for sv in (-1, 1):
+            p = c[:2] + su * (lx / 2 - 0.06) * t + sv * (ly / 2 - 0.06) * n
+            box(mb, [p[0], p[1], c[2] + (lz - 0.03) / 2], [0.05, 0.05, lz - 0.03], yaw)
+
+
+def chair(mb: MeshBuilder, base, yaw: float) -> None:
+    """Office chair on ``base (3,)`` facing ``yaw``: seat, backrest, central column, foot."""
+    c = np.asarray(base, dtype=np.float64)
+    t = np.array([np.cos(yaw), np.sin(yaw)])
+    box(mb, [c[0], c[1], c[2] + 0.47], [0.48, 0.48, 0.06], yaw)
+    b = c[:2] - 0.22 * t
+    box(mb, [b[0], b[1], c[2] + 0.75], [0.05, 0.46, 0.5], yaw)
+    cylinder(mb, [c[0], c[1], c[2] + 0.06], 0.03, 0.38, 6)
+    box(mb, [c[0], c[1], c[2] + 0.03], [0.6, 0.6, 0.06], yaw + np.pi / 4)
+
+
+def log(mb: MeshBuilder, p0, p1, radius: float, sides: int = 8) -> None:
+    """A fallen trunk or a pipe: a ``sides``-gon tube from ``p0 (3,)`` to ``p1 (3,)`` with caps."""
+    a = np.asarray(p0, dtype=np.float64)
+    b = np.asarray(p1, dtype=np.float64)
+    axis = b - a
+    L = float(np.linalg.norm(axis))
+    if L < 1e-6:
+        return
+    axis /= L
+    helper = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    e1 = np.cross(axis, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    ang = np.arange(sides) * 2 * np.pi / sides
+    ring = radius * (np.cos(ang)[:, None] * e1 + np.sin(ang)[:, None] * e2)
+    v = np.concatenate([a + ring, b + ring, [a, b]])
+    i = np.arange(sides)
+    j = (i + 1) % sides
+    side = np.concatenate([np.c_[i, j, j + sides], np.c_[i, j + sides, i + sides]])
+    caps = np.concatenate([np.c_[np.full(sides, 2 * sides), j, i],
+                           np.c_[np.full(sides, 2 * sides + 1), i + sides, j + sides]])
+    mb.add(v, np.concatenate([side, caps]))
+
+
+def stairs(mb: MeshBuilder, origin, yaw: float, width: float, rise_total: float,
+           rise: float = 0.18, tread: float = 0.28) -> None:
+    """A straight flight of solid steps climbing along ``yaw`` from ``origin (3,)`` (xy of the
+    first step's front left corner, floor z) to ``rise_total`` m up, ``width`` m to the right;
+    ``rise`` / ``tread`` m a step (a comfortable 0.18 / 0.28 m)."""
+    o = np.asarray(origin, dtype=np.float64)
+    t = np.array([np.cos(yaw), np.sin(yaw)])
+    n = np.array([t[1], -t[0]])  # to the right
+    steps = max(1, int(np.ceil(rise_total / rise)))
+    for k in range(steps):
+        frame_box(mb, o[:2], t, n, k * tread, (k + 1) * tread, 0.0, width,
+                  o[2] - 0.05, o[2] + min(rise_total, (k + 1) * rise))

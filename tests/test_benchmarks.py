@@ -1,0 +1,50 @@
+"""Smoke runs of the benchmarks at tiny sizes: they run, and their figures are consistent.
+
+No timing is asserted beyond coarse consistency (tiny sizes on a shared machine are noisy)."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+from _cli import CACHE, REPO
+
+#: the parts of benchmarks/train_step_profile.py, by their JSON prefix
+PROFILE_PARTS = ("step", "clusters", "forward", "fwd_bwd", "optimizer", "matmuls")
+#: (b) + (d) + (e) against (a): the same work cut in pieces, within this factor either way
+#: (tiny sizes: dispatch overheads and load dominate, so only an absurd split fails)
+PARTS_SUM_FACTOR = 3.0
+
+
+def run_benchmark(script: str, *args: str) -> dict:
+    """``python benchmarks/<script> args...``; the JSON object of its last line."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu", **CACHE)
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / script), *args], cwd=REPO,
+                       capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_train_step_profile_small():
+    f = run_benchmark("train_step_profile.py", "--small", "--runs", "1")
+    assert f["benchmark"] == "train_step_profile" and f["small"] and f["runs"] == 1
+    for part in PROFILE_PARTS:
+        for suffix in ("median_s", "share", "compile_s", "xla_gflop", "xla_gbytes"):
+            assert f"{part}_{suffix}" in f, f"{part}_{suffix}"
+        assert f[f"{part}_median_s"] > 0, part
+    for key in ("floor_at_peak_s", "step_over_floor", "outside_matmuls_share", "parts_sum_s",
+                "matmul_peak_gflops", "packed_gflop", "packed_rows", "metrics_difference"):
+        assert key in f and math.isfinite(f[key]), key
+    # the parts compute the step's function: its first metrics equal part (d)'s
+    assert f["metrics_difference"] < 1e-3
+    ratio = (f["clusters_median_s"] + f["fwd_bwd_median_s"] + f["optimizer_median_s"]) \
+        / f["step_median_s"]
+    assert 1.0 / PARTS_SUM_FACTOR <= ratio <= PARTS_SUM_FACTOR, ratio
+    # the packed rows are the tiers' slots; the analytic count of the per-point products is
+    # XLA's count of the plain product chains (part (f): no loops, nothing fused away)
+    assert f["packed_rows"] == sum(cap * n for cap, n in f["packed_tiers"])
+    assert sum(n for _, n in f["packed_tiers"]) == 3 * f["batch_triplets"] * f["num_clusters"]
+    assert math.isclose(f["matmuls_xla_gflop"], f["point_gflop"], rel_tol=1e-3)
+    assert math.isclose(f["floor_at_peak_s"], f["packed_gflop"] / f["matmul_peak_gflops"])
