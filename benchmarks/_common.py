@@ -93,6 +93,17 @@ def gemm_gflops(m: int, k: int, n: int, runs: int = 3, dtype: str = "float32") -
     return 2.0 * m * k * n / t["min_s"] / 1e9
 
 
+def memory_bandwidth_gbs(megabytes: int = 256, runs: int = 5) -> float:
+    """Measured memory bandwidth (GB/s) of a streaming elementwise op (``x * a + b`` over a
+    float32 array of ``megabytes``: each byte read once and written once), the rate that bounds
+    memory-bound work such as BatchNorm, ReLU and max-pooling over large activations."""
+    n = megabytes * (1 << 20) // 4
+    x = jnp.ones((n,), jnp.float32)
+    f = jax.jit(lambda v: v * 1.0001 + 0.5)
+    t = time_fn(lambda: f(x), runs=runs)
+    return 2.0 * n * 4 / t["min_s"] / 1e9
+
+
 def machine_load() -> dict[str, float]:
     """1-minute load average and CPU count (other processes distort timings)."""
     try:

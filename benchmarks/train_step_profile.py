@@ -46,7 +46,8 @@ import optax  # noqa: E402
 
 import configs  # noqa: E402
 from _common import (add_process_flags, describe_process_flags, machine_load,  # noqa: E402
-                     matmul_peak_gflops, print_json, use_process_flags)
+                     matmul_peak_gflops, memory_bandwidth_gbs, print_json,
+                     use_process_flags)
 from train_step import (compile_step, plan_sample_tiers, synthetic_batch,  # noqa: E402
                         time_alternating)
 from featnet_jax.config import FeatNetConfig  # noqa: E402
@@ -236,10 +237,13 @@ def write_trace(parts: dict, trace_dir: str) -> None:
                 jax.block_until_ready(p["run"]())
 
 
-def conclusions(res: dict, flops: dict, peak: float) -> dict[str, float]:
+def conclusions(res: dict, flops: dict, peak: float, bandwidth: float) -> dict[str, float]:
     """The figures of issue 20 target 3: the packed FLOPs' floor at the peak, the step's ratio
-    to it, the part of the step outside the matrix products."""
+    to it, the part of the step outside the matrix products, and the time XLA's bytes of the
+    parts (b) + (d) + (e) take at the measured memory ``bandwidth`` (GB/s): a second floor, for
+    the memory-bound work."""
     step, mm = res["step"]["median_s"], res["matmuls"]["median_s"]
+    part_bytes = sum(res[k]["xla_gbytes"] for k in ("clusters", "fwd_bwd", "optimizer"))
     parts_sum = sum(res[k]["median_s"] for k in ("clusters", "fwd_bwd", "optimizer"))
     floor = flops["total"] / peak
     return {
@@ -252,10 +256,13 @@ def conclusions(res: dict, flops: dict, peak: float) -> dict[str, float]:
         "outside_matmuls_share": 1.0 - mm / step,
         "networks_outside_matmuls_s": res["fwd_bwd"]["median_s"] - mm,
         "parts_sum_s": parts_sum, "parts_sum_over_step": parts_sum / step,
+        "memory_bandwidth_gbs": bandwidth, "parts_xla_gbytes": part_bytes,
+        "bytes_at_bandwidth_s": part_bytes / bandwidth,
     }
 
 
-def report(args, cfg, tiers, rows, res, flops, peak, c, losses, settings, loads) -> None:
+def report(args, cfg, tiers, rows, res, flops, peak, bandwidth, c, losses, settings,
+           loads) -> None:
     """The readable report (before the JSON line)."""
     g = cfg.num_clusters * 3 * args.batch
     print(f"packed train step profile ({args.mode}, loss {args.loss}), B={args.batch} triplets x "
@@ -276,8 +283,9 @@ def report(args, cfg, tiers, rows, res, flops, peak, c, losses, settings, loads)
         mm = (f"{mf:9.2f} {mf / r['median_s']:8.1f}" if mf else f"{'-':>9s} {'-':>8s}")
         print(f"  {label:38s} {r['median_s']:9.3f} {r['median_s'] / step:7.2f} {mm} "
               f"{r['xla_gflop']:10.2f} {r['xla_gbytes']:7.2f} {r['compile_s']:9.1f}")
-    k = conclusions(res, flops, peak)
-    print(f"  matmul peak (square {args.peak_n}^3 product) {peak:.1f} GFLOP/s")
+    k = conclusions(res, flops, peak, bandwidth)
+    print(f"  matmul peak (square {args.peak_n}^3 product) {peak:.1f} GFLOP/s; memory bandwidth "
+          f"(streaming x * a + b) {bandwidth:.1f} GB/s")
     print(f"  floor: the packed step's {flops['total']:.2f} GFLOP of matrix products (fwd + 2x "
           f"bwd) at the peak = {k['floor_at_peak_s']:.3f} s; the step is "
           f"{k['step_over_floor']:.2f}x that floor (target <= 2x); "
@@ -292,6 +300,9 @@ def report(args, cfg, tiers, rows, res, flops, peak, c, losses, settings, loads)
           f"{res['optimizer']['median_s']:.3f} s, the networks' other work "
           f"{k['networks_outside_matmuls_s']:.3f} s ((d) - (f))")
     print(f"  (b) + (d) + (e) = {k['parts_sum_s']:.3f} s = {k['parts_sum_over_step']:.2f}x (a)")
+    print(f"  their memory traffic (XLA's bytes accessed) {k['parts_xla_gbytes']:.2f} GB at "
+          f"{bandwidth:.1f} GB/s = {k['bytes_at_bandwidth_s']:.3f} s: with the FLOP floor, "
+          f"{k['floor_at_peak_s'] + k['bytes_at_bandwidth_s']:.3f} s if the two never overlap")
     print(f"  {describe_process_flags(settings)}")
     print(f"  load average     {loads[0]['load1']:.2f} -> {loads[1]['load1']:.2f} on "
           f"{loads[0]['cpus']} CPUs (other processes distort timings)")
@@ -320,6 +331,7 @@ def main() -> None:
 
     load_before = machine_load()
     peak = matmul_peak_gflops(args.peak_n)
+    bandwidth = memory_bandwidth_gbs(16 if args.small else 256)
     batch = synthetic_batch(np.random.default_rng(0), args.batch, args.points)
     samples = [synthetic_batch(np.random.default_rng(s), args.batch, args.points) for s in (1, 2)]
     use_pose = "pose" in args.loss
@@ -339,7 +351,7 @@ def main() -> None:
     g = 3 * args.batch * cfg.num_clusters
     flops = packed_flops(cfg, args.mode, fed["rows"], g)
     c = fed["clusters"]
-    report(args, cfg, tiers, fed["rows"], res, flops, peak, c, (first_loss, loss_diff),
+    report(args, cfg, tiers, fed["rows"], res, flops, peak, bandwidth, c, (first_loss, loss_diff),
            settings, (load_before, load_after))
     figures = {
         "benchmark": "train_step_profile", "small": args.small, "mode": args.mode,
@@ -353,7 +365,7 @@ def main() -> None:
         "forward_gflop": flops["forward"], "recompute_gflop": flops["recompute"],
         "load1_before": load_before["load1"], "load1_after": load_after["load1"],
         "cpus": load_before["cpus"], "trace_dir": args.trace, **settings,
-        **conclusions(res, flops, peak),
+        **conclusions(res, flops, peak, bandwidth),
     }
     for key_, _ in PARTS:
         r = res[key_]

@@ -1,6 +1,7 @@
 """Keypoint detection and description of a whole point cloud (REFERENCE.md "Inference protocol").
 
-:func:`detect_and_describe` runs the detector with every point as a cluster centre, keeps the
+:func:`detect_and_describe` runs the detector with every point (or every
+``config.detector_stride``-th) as a cluster centre, keeps the
 local maxima of the attention (:func:`~featnet_jax.suppression.nms`), drops weak ones (``attention < beta * max``), keeps
 the ``M`` strongest and describes only those, each cluster rotated into the canonical frame given
 by the detector's orientation at the keypoint (Yew & Lee, ECCV 2018, Sec. 3.3 and 4).
@@ -174,10 +175,13 @@ def detect_and_describe(variables: dict, points: ArrayLike, key: jax.Array | Non
                         config: FeatNetConfig = FeatNetConfig(), pad: bool = True) -> Features:
     """3DFeat-Net keypoints and descriptors of one point cloud (REFERENCE.md "Inference").
 
-    Every point is a cluster centre for the detector (ball query of ``config.nsample`` points
-    within ``config.radius``; a keyed uniformly random subset of the in-radius points when ``key``
-    is given, else the first ``nsample`` in index order), which gives attention and orientation
-    for every point, computed in chunks of ``config.chunk_size`` centres (memory bound). Then
+    Every point (the paper's protocol; every ``config.detector_stride``-th point when that is
+    > 1, as the shipped weights' config sets it: issue 20, BUILD_NOTES section 1.3) is a cluster
+    centre for the detector (ball query of ``config.nsample`` points within ``config.radius``; a
+    keyed uniformly random subset of the in-radius points when ``key`` is given, else the first
+    ``nsample`` in index order; the detector sees ``config.detector_nsample`` of them spread over
+    the ball when that is > 0, :func:`detector_samples`), which gives attention and orientation
+    for every centre, computed in chunks of ``config.chunk_size`` centres (memory bound). Then
     :func:`nms` with ``config.nms_radius`` / ``config.nms_neighbors``, the threshold
     ``attention >= config.beta * max attention``, and the ``M = config.max_keypoints`` strongest
     points; only those are described, each cluster rotated by ``R(-orientation)`` about z.
