@@ -3,7 +3,7 @@ dataset: overlapping test pairs against pairs of different places.
 
     python benchmarks/failure_calibration.py --data_dir /work/data/synth \\
         [--non_overlapping 400] [--clouds 0] [--checkpoint WEIGHTS | --weights NAME] \\
-        [--cache_dir DIR] [--seed 0]
+        [--cache_dir DIR] [--seed 0] [--detector_stride K --detector_nsample S]
 
 Overlapping pairs: ``test_models/groundtruths.txt`` (registered idx2 -> idx1, as the test
 protocol). Non-overlapping pairs: random pairs of the same test clouds whose centres (the simulator's
@@ -43,7 +43,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from featnet_jax.acceptance import STATISTICS, Evidence  # noqa: E402
-from featnet_jax.config import RansacConfig  # noqa: E402
+from featnet_jax.config import RansacConfig, inference_config  # noqa: E402
 from featnet_jax.datasets.oxford import read_groundtruths  # noqa: E402
 from featnet_jax.evaluation.metrics import SUCCESS_RRE, SUCCESS_RTE, is_success  # noqa: E402
 from featnet_jax.features import Features  # noqa: E402
@@ -151,9 +151,15 @@ def main(argv=None) -> None:
                     "this many test clouds (by index; 0: all), to bound the cost")
     ap.add_argument("--cache_dir", default=None, help="keep each cloud's features here")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--detector_stride", type=int, default=None,
+                    help="FeatNetConfig.detector_stride (default: the weights' config)")
+    ap.add_argument("--detector_nsample", type=int, default=None,
+                    help="FeatNetConfig.detector_nsample (default: the weights' config)")
     args = ap.parse_args(argv)
 
     variables, config, wname = load_model(args.checkpoint, args.weights)
+    config = inference_config(config, detector_nsample=args.detector_nsample,
+                              detector_stride=args.detector_stride)
     rcfg = RansacConfig()
     gts = read_groundtruths(os.path.join(args.data_dir, "test_models", "groundtruths.txt"))
     if args.clouds:

@@ -176,7 +176,7 @@ def detect_and_describe(variables: dict, points: ArrayLike, key: jax.Array | Non
     """3DFeat-Net keypoints and descriptors of one point cloud (REFERENCE.md "Inference").
 
     Every point (the paper's protocol; every ``config.detector_stride``-th point when that is
-    > 1, as the shipped weights' config sets it: issue 20, BUILD_NOTES section 1.3) is a cluster
+    > 1: a faster option, README "Speed", BUILD_NOTES section 1.3) is a cluster
     centre for the detector (ball query of ``config.nsample`` points within ``config.radius``; a
     keyed uniformly random subset of the in-radius points when ``key`` is given, else the first
     ``nsample`` in index order; the detector sees ``config.detector_nsample`` of them spread over
