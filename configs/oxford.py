@@ -10,6 +10,17 @@ Weak supervision only (GPS-tagged triplets), Adam with a constant learning rate 
 paper trains 60-70) with the detector freshly initialised and the descriptor from phase 1.
 Augmentations in the original's order, and an anchor may be its own positive (as the original).
 
+What this recipe gave here (issue 21, BUILD_NOTES.md section 6; ``configs/weak_study.py``, the
+same recipe scaled to a 2-core CPU: 200 + 800 steps, Adam 1e-3 cosine, K = 256, on the simulator's
+``default`` preset): validation FPR@95 0.578-0.588 in pretraining and 0.616 at phase-2 step 300,
+below FPFH's 0.624 on the same 1,000 cluster pairs, then 0.62-0.79 (above it) from step 400 on,
+while the same run with the pose term added (``weak+pose``) or alone (``pose``) stays at
+0.42-0.45. On yaw-turned pairs every learned model is at 0.92-0.96. The weak model
+registers 63 % of 30 synthetic test pairs and 50 % of 10 trials of the real pair (shipped as
+``--weights=weak``). The measured cause is the learned orientation (it follows a turned cluster
+within 15 deg only 10 % of the time); ``--config.model.orientation=pca`` is the next experiment.
+A GPU run at the paper's length may behave differently; this is what a CPU user should expect.
+
 Validation: the ``clusters/`` of the Oxford data is the paper's Table 1 test set, so it never
 validates; without ``--config.val_dir=FOLDER`` (a ``clusters/`` made from held-out training
 clouds) the run has no validation FPR@95, and ``export_weights --which=best`` takes the latest
