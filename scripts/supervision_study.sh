@@ -12,11 +12,15 @@ for loss in weak weak+pose pose; do
   python3 -m experiments.train --config="configs/weak_study.py:$loss" --data_dir="$DATA" \
       --workdir="$RUNS/study_$loss" --noprogress
 done
-# hand-crafted reference on the validation clusters
-[ -f "$RUNS/study_fpfh/results.json" ] || python3 -m experiments.evaluate --task=descriptors \
-    --dataset=synthetic --data_dir="$DATA" --output_dir="$RUNS/study_fpfh" --methods=fpfh --max_pairs=1000
+# why the weak run does what it does (BUILD_NOTES section 6), with FPFH on exactly the runs'
+# validation pairs (the same random 1,000 of clusters/, every point of each ball): the plot's
+# reference line; ~10 min
+[ -f "$RUNS/study_diagnosis/diagnose_weak.json" ] || python3 -m experiments.diagnose_weak \
+    --data_dir="$DATA" --run="$RUNS/study_weak" --output_dir="$RUNS/study_diagnosis" --fpfh
+FPFH=$(python3 -c "import json,sys; print(round(json.load(open(sys.argv[1]))['fpfh']['fpr95'], 3))" \
+    "$RUNS/study_diagnosis/diagnose_weak.json")
 python3 -m experiments.plot_curves --runs="$RUNS/study_weak,$RUNS/study_weak+pose,$RUNS/study_pose" \
-    --labels=weak,weak+pose,pose --out=docs/supervision_study.png
+    --labels=weak,weak+pose,pose --reference="$FPFH:FPFH" --out=docs/supervision_study.png
 for loss in weak weak+pose pose; do
   [ -f "$RUNS/study_$loss/eval_synth/results.json" ] || python3 -m experiments.evaluate \
       --dataset=synthetic --data_dir="$DATA" --checkpoint="$RUNS/study_$loss" \
