@@ -246,25 +246,36 @@ def _group_alive(pgid: int) -> bool:
         return False
 
 
+#: tries of make_synthetic --preset=tiny before a signal arrives in time (an attempt that finished
+#: first is redone; StopIteration fails the test when none is interrupted)
+_SIGNAL_ATTEMPTS = 6
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and PR_SET_PDEATHSIG")
 def test_make_synthetic_ctrl_c_and_kill(tmp_path):
     """Ctrl-C (SIGINT to the process group, as a terminal sends it) stops with one line and
     status 130; a parent killed with SIGKILL takes its pool workers with it, without
     BrokenPipeError tracebacks; the folder is then an unfinished dataset."""
-    out = tmp_path / "synth"
-    args = ("--preset=tiny", f"--out={out}", "--workers=2")
+    attempts = iter(range(_SIGNAL_ATTEMPTS))
     for sig in (signal.SIGINT, signal.SIGKILL):
-        log = tmp_path / f"stderr_{sig.name}.txt"
-        with open(log, "w") as err:
-            p = start_cli("make_synthetic", *args, stderr=err)
-            try:
-                _wait(lambda: len(_children(p.pid)) >= 2, 120, "the pool's workers")
-                os.killpg(p.pid, signal.SIGINT) if sig == signal.SIGINT else p.kill()
-                p.wait(timeout=60)
-                _wait(lambda: not _group_alive(p.pid), 30, "the workers to end")
-            finally:
-                if _group_alive(p.pid):
-                    os.killpg(p.pid, signal.SIGKILL)
+        while True:
+            # a fresh folder per attempt: on a loaded machine the tiny dataset can be finished
+            # (status 0) before the signal arrives; that attempt tells nothing, so it is redone
+            out = tmp_path / f"synth_{next(attempts)}"
+            args = ("--preset=tiny", f"--out={out}", "--workers=2")
+            log = out.with_suffix(".stderr.txt")
+            with open(log, "w") as err:
+                p = start_cli("make_synthetic", *args, stderr=err)
+                try:
+                    _wait(lambda: len(_children(p.pid)) >= 2, 120, "the pool's workers")
+                    os.killpg(p.pid, signal.SIGINT) if sig == signal.SIGINT else p.kill()
+                    p.wait(timeout=60)
+                    _wait(lambda: not _group_alive(p.pid), 30, "the workers to end")
+                finally:
+                    if _group_alive(p.pid):
+                        os.killpg(p.pid, signal.SIGKILL)
+            if not (p.returncode == 0 and (out / "COMPLETE").exists()):
+                break
         text = log.read_text()
         assert "Traceback" not in text and "BrokenPipeError" not in text, text
         if sig == signal.SIGINT:
