@@ -246,9 +246,13 @@ def _group_alive(pgid: int) -> bool:
         return False
 
 
-#: tries of make_synthetic --preset=tiny before a signal arrives in time (an attempt that finished
-#: first is redone; StopIteration fails the test when none is interrupted)
-_SIGNAL_ATTEMPTS = 6
+#: the dataset interrupted: ``default`` (minutes of work) rather than ``tiny``, which on a loaded
+#: CI machine was finished (status 0) before the signal arrived in every one of 6 tries; the
+#: signal goes as soon as the pool's workers exist, so the size costs nothing
+_SIGNAL_PRESET = "default"
+#: tries before a signal arrives in time (an attempt that finished first is redone;
+#: StopIteration fails the test when none is interrupted)
+_SIGNAL_ATTEMPTS = 3
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and PR_SET_PDEATHSIG")
@@ -259,10 +263,10 @@ def test_make_synthetic_ctrl_c_and_kill(tmp_path):
     attempts = iter(range(_SIGNAL_ATTEMPTS))
     for sig in (signal.SIGINT, signal.SIGKILL):
         while True:
-            # a fresh folder per attempt: on a loaded machine the tiny dataset can be finished
-            # (status 0) before the signal arrives; that attempt tells nothing, so it is redone
+            # a fresh folder per attempt: an attempt finished (status 0) before the signal
+            # arrives tells nothing, so it is redone
             out = tmp_path / f"synth_{next(attempts)}"
-            args = ("--preset=tiny", f"--out={out}", "--workers=2")
+            args = (f"--preset={_SIGNAL_PRESET}", f"--out={out}", "--workers=2")
             log = out.with_suffix(".stderr.txt")
             with open(log, "w") as err:
                 p = start_cli("make_synthetic", *args, stderr=err)
@@ -286,4 +290,4 @@ def test_make_synthetic_ctrl_c_and_kill(tmp_path):
                 "already written"), text
         else:
             assert p.returncode == -signal.SIGKILL
-    assert "--preset=tiny --seed=0" in unfinished_message(out)
+    assert f"--preset={_SIGNAL_PRESET} --seed=0" in unfinished_message(out)
