@@ -3,6 +3,7 @@ compilation cache shared by the test session, and randomly initialised weights o
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -39,7 +40,15 @@ def start_cli(module: str, *args: str, stderr, env: dict | None = None) -> subpr
     e.update(env or {})
     return subprocess.Popen([sys.executable, "-m", f"experiments.{module}", *args], cwd=REPO,
                             stdout=subprocess.DEVNULL, stderr=stderr, env=e,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_foreground_signals)
+
+
+def _foreground_signals() -> None:
+    """In the child before exec: Ctrl-C with its default action, as a terminal's foreground job
+    has it. A process started in the background by a script (``cmd &`` without job control)
+    inherits SIGINT ignored, and Python then keeps it ignored: the Ctrl-C tests would see the
+    command run on to the end (seen when the suite was started that way)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def random_variables():

@@ -246,10 +246,8 @@ def _group_alive(pgid: int) -> bool:
         return False
 
 
-#: the dataset interrupted: ``default`` (minutes of work) rather than ``tiny``, which on a loaded
-#: CI machine was finished (status 0) before the signal arrived in every one of 6 tries; the
-#: signal goes as soon as the pool's workers exist, so the size costs nothing
-_SIGNAL_PRESET = "default"
+#: the dataset interrupted (seconds of work)
+_SIGNAL_PRESET = "tiny"
 #: tries before a signal arrives in time (an attempt that finished first is redone;
 #: StopIteration fails the test when none is interrupted)
 _SIGNAL_ATTEMPTS = 3
