@@ -236,3 +236,15 @@ def test_detector_work_settings_checked():
         CFG.replace(detector_nsample=CFG.nsample + 1)
     with pytest.raises(ValueError, match="detector_stride"):
         CFG.replace(detector_stride=0)
+
+
+def test_detector_work_flags_out_of_range_are_user_errors():
+    """``--detector_nsample`` / ``--detector_stride`` reach the config through inference_config,
+    which names the bad setting instead of raising from deep inside."""
+    from featnet_jax.config import inference_config
+    from featnet_jax.errors import UserError
+    for kw in ({"detector_stride": 0}, {"detector_nsample": CFG.nsample + 1},
+               {"detector_nsample": -1}):
+        with pytest.raises(UserError, match="detector_"):
+            inference_config(CFG, **kw)
+    assert inference_config(CFG, detector_stride=2).detector_stride == 2

@@ -77,6 +77,18 @@ def box(mb: MeshBuilder, center, size, yaw: float = 0.0) -> None:
     frame_box(mb, c[:2], t, n, -lx / 2, lx / 2, -ly / 2, ly / 2, c[2] - lz / 2, c[2] + lz / 2)
 
 
+def _tube_faces(sides: int) -> np.ndarray:
+    """Triangles ``(4 * sides, 3)`` of a closed tube whose vertices are two rings of ``sides``
+    (bottom ``0..sides-1``, top ``sides..2*sides-1``) and the two cap centres (``2*sides``,
+    ``2*sides + 1``)."""
+    i = np.arange(sides)
+    j = (i + 1) % sides
+    side = np.concatenate([np.c_[i, j, j + sides], np.c_[i, j + sides, i + sides]])
+    caps = np.concatenate([np.c_[np.full(sides, 2 * sides), j, i],
+                           np.c_[np.full(sides, 2 * sides + 1), i + sides, j + sides]])
+    return np.concatenate([side, caps])
+
+
 def cylinder(mb: MeshBuilder, base, radius: float, height: float, sides: int = 8) -> None:
     """Vertical cylinder (``sides``-gon) standing on ``base (3,)``."""
     b = np.asarray(base, dtype=np.float64)
@@ -84,12 +96,7 @@ def cylinder(mb: MeshBuilder, base, radius: float, height: float, sides: int = 8
     ring = np.c_[b[0] + radius * np.cos(a), b[1] + radius * np.sin(a)]
     v = np.concatenate([np.c_[ring, np.full(sides, b[2])], np.c_[ring, np.full(sides, b[2] + height)],
                         [[b[0], b[1], b[2]], [b[0], b[1], b[2] + height]]])
-    i = np.arange(sides)
-    j = (i + 1) % sides
-    side = np.concatenate([np.c_[i, j, j + sides], np.c_[i, j + sides, i + sides]])
-    caps = np.concatenate([np.c_[np.full(sides, 2 * sides), j, i],
-                           np.c_[np.full(sides, 2 * sides + 1), i + sides, j + sides]])
-    mb.add(v, np.concatenate([side, caps]))
+    mb.add(v, _tube_faces(sides))
 
 
 def leaves(mb: MeshBuilder, rng: np.random.Generator, center, radii, density: float,
@@ -531,12 +538,7 @@ def log(mb: MeshBuilder, p0, p1, radius: float, sides: int = 8) -> None:
     ang = np.arange(sides) * 2 * np.pi / sides
     ring = radius * (np.cos(ang)[:, None] * e1 + np.sin(ang)[:, None] * e2)
     v = np.concatenate([a + ring, b + ring, [a, b]])
-    i = np.arange(sides)
-    j = (i + 1) % sides
-    side = np.concatenate([np.c_[i, j, j + sides], np.c_[i, j + sides, i + sides]])
-    caps = np.concatenate([np.c_[np.full(sides, 2 * sides), j, i],
-                           np.c_[np.full(sides, 2 * sides + 1), i + sides, j + sides]])
-    mb.add(v, np.concatenate([side, caps]))
+    mb.add(v, _tube_faces(sides))
 
 
 def stairs(mb: MeshBuilder, origin, yaw: float, width: float, rise_total: float,

@@ -36,6 +36,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
+from featnet_jax.config import RansacConfig
 from featnet_jax.errors import DatasetError, UserError
 from featnet_jax.geometry import make_transform, rotation_z
 from featnet_jax.io import write_bin
@@ -69,8 +70,8 @@ POSE_ATTEMPTS = 8
 #: :data:`OVERLAP_DISTANCE` of the first under the ground truth (test sets keep overlapping
 #: pairs; 3DMatch keeps pairs with 30 % overlap).
 MIN_OVERLAP = 0.3
-#: The protocol's RANSAC inlier threshold (``RansacConfig.threshold``), m.
-OVERLAP_DISTANCE = 1.0
+#: The protocol's RANSAC inlier threshold, m.
+OVERLAP_DISTANCE = RansacConfig.threshold
 #: A mount stays this far below the lowest thing hanging from a ceiling (the layout's facts
 #: ``ceiling_z - ceiling_band``), m: a roof-rack Lidar in a 2.3 m parking garage sits lower.
 CEILING_CLEARANCE = 0.2
