@@ -24,6 +24,18 @@ log = logging.getLogger(__name__)
 INIT_PARTS = ("descriptor", "all")
 
 
+def _variables_of(path: Path) -> dict:
+    """Variables of a weights file or weights folder (``pretrained.load_variables``), else the
+    latest checkpoint of a training run."""
+    from featnet_jax import pretrained   # the shipped weights' reader
+
+    if path.is_file() or (path / pretrained.WEIGHTS_FILE).is_file():
+        variables, _ = pretrained.load_variables(path)
+        return variables
+    variables, _ = restore_variables(path, which="latest")
+    return variables
+
+
 def init_from_run(path: Path, state, parts: str = "descriptor"):
     """``state`` with the parameters and BN statistics of the run at ``path``: the descriptor's
     (``parts="descriptor"``, the paper's phase 2), or the whole network's (``parts="all"``).
@@ -38,7 +50,7 @@ def init_from_run(path: Path, state, parts: str = "descriptor"):
     """
     if parts not in INIT_PARTS:
         raise CheckpointError(f"init_parts must be 'descriptor' or 'all', got {parts!r}")
-    variables, _ = restore_variables(path, which="latest")
+    variables = _variables_of(Path(path))
     params = dict(state.params)
     stats = dict(state.batch_stats)
     for name in (("descriptor",) if parts == "descriptor" else tuple(params)):

@@ -135,6 +135,24 @@ def test_full_phase_starts_from_pretrained_descriptor(data_dir, tmp_path):
                zip(_leaves(state.params["descriptor"]), _leaves(fresh.params["descriptor"])))
 
 
+def test_init_from_a_weights_file_takes_the_whole_network(tmp_path):
+    """``init_from`` may name a shipped ``.msgpack`` (configs/mixture.py starts from one)."""
+    from featnet_jax import pretrained
+
+    weights = pretrained.DEFAULT_WEIGHTS_DIR / pretrained.WEIGHTS_FILE
+    shipped, mcfg = pretrained.load_variables(weights)
+    tx, _ = optim.make_optimizer(_config(tmp_path).optimizer, 4)
+    fresh = train_loop._initial_state(mcfg, jax.random.key(0), tx, 256)
+    for source in (weights, weights.parent):     # the file, and its folder
+        state = warm_start.init_from_run(source, fresh, parts="all")
+        for x, y in zip(_leaves(state.params), _leaves(shipped["params"])):
+            np.testing.assert_array_equal(x, y)
+        for x, y in zip(_leaves(state.batch_stats), _leaves(shipped["batch_stats"])):
+            np.testing.assert_array_equal(x, y)
+    assert any(not np.array_equal(x, y) for x, y in
+               zip(_leaves(fresh.params), _leaves(shipped["params"])))
+
+
 def test_nan_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
     cfg = _config(data_dir, pretrain_steps=4)
     real = train_loop._train_step_fn

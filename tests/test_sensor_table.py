@@ -1,0 +1,152 @@
+"""The per-sensor table (featnet_jax/evaluation/sensor_table.py) against hand-made results.json
+dicts with the pooled figures worked out by hand, and experiments.evaluate_sensors end to end on
+two tiny generated cells (random weights, one pair each, the fast detector settings): a cell's
+row is its results.json, a rerun skips the finished cells, --compare against itself says
+"same", other settings are refused naming them."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from _cli import run_cli
+from featnet_jax.evaluation import sensor_table as st
+from featnet_jax.sim import sensor_tests
+from featnet_jax.sim.scenes import SCENES
+
+
+def _res(**methods) -> dict:
+    """A results.json: ``method=(num_pairs, success_rate, avg_iterations, precision_1m)``."""
+    return {m: {"num_pairs": n, "success_rate": s, "avg_iterations": i, "precision_1m": p,
+                "rte_mean": 0.5} for m, (n, s, i, p) in methods.items()}
+
+
+#: Two sensors: vlp16 with two cells (10 and 5 pairs, the second without a precision), os0_128
+#: with one (4 pairs).
+CELLS = [
+    st.CellResults("vlp16", "street", _res(ours=(10, 0.9, 9000.0, 0.08),
+                                           iss_fpfh=(10, 0.7, 10000.0, 0.05))),
+    st.CellResults("vlp16", "parking_garage", _res(ours=(5, 0.2, 10000.0, None),
+                                                   iss_fpfh=(5, 0.4, 10000.0, 0.02))),
+    st.CellResults("os0_128", "corridor", _res(ours=(4, 0.5, 4000.0, 0.2),
+                                               iss_fpfh=(4, 0.25, 6000.0, 0.1))),
+]
+#: Another root: parking_garage missing; street worse, corridor the same success, better
+#: precision.
+OTHER = [
+    st.CellResults("vlp16", "street", _res(ours=(10, 0.8, 9500.0, 0.07))),
+    st.CellResults("vlp16", "parking_garage", None),
+    st.CellResults("os0_128", "corridor", _res(ours=(4, 0.5, 5000.0, 0.25))),
+]
+
+
+def test_rows_pooled_and_mean_by_hand():
+    t = st.sensor_table(CELLS, ["ours", "iss_fpfh"])
+    json.dumps(t)     # JSON-ready
+    assert [(c["sensor"], c["scene"], c["num_pairs"]) for c in t["cells"]] == [
+        ("vlp16", "street", 10), ("vlp16", "parking_garage", 5), ("os0_128", "corridor", 4)]
+    assert t["cells"][1]["methods"]["ours"] == {"num_pairs": 5, "success_rate": 0.2,
+                                                "avg_iterations": 10000.0, "precision_1m": None}
+    vlp, os0 = t["sensors"]
+    assert (vlp["sensor"], vlp["cells"], vlp["num_pairs"]) == ("vlp16", 2, 15)
+    ours = vlp["methods"]["ours"]
+    assert ours["success_rate"] == pytest.approx((9 + 1) / 15)      # 9 of 10 and 1 of 5 pairs
+    assert ours["avg_iterations"] == pytest.approx((10 * 9000 + 5 * 10000) / 15)
+    assert ours["precision_1m"] == pytest.approx(0.08)              # the cell with a figure
+    iss = vlp["methods"]["iss_fpfh"]
+    assert iss["success_rate"] == pytest.approx((7 + 2) / 15)
+    assert iss["precision_1m"] == pytest.approx((10 * 0.05 + 5 * 0.02) / 15)
+    assert os0["methods"]["ours"]["success_rate"] == pytest.approx(0.5)
+    mean = t["mean"]
+    assert (mean["cells"], mean["num_pairs"]) == (3, 19)
+    assert mean["methods"]["ours"]["success_rate"] == pytest.approx((0.9 + 0.2 + 0.5) / 3)
+    assert mean["methods"]["ours"]["avg_iterations"] == pytest.approx((9000 + 10000 + 4000) / 3)
+    assert mean["methods"]["ours"]["precision_1m"] == pytest.approx((0.08 + 0.2) / 2)
+    assert mean["methods"]["iss_fpfh"]["success_rate"] == pytest.approx((0.7 + 0.4 + 0.25) / 3)
+    assert "compare" not in mean
+
+
+def test_compare_verdicts_over_common_cells():
+    t = st.sensor_table(CELLS, ["ours"], OTHER)
+    street, garage, corridor = (c["compare"] for c in t["cells"])
+    assert street["verdict"]["verdict"] == "better"
+    assert street["verdict"]["key"] == "success_rate"
+    assert street["verdict"]["difference"] == pytest.approx(0.1)
+    assert garage == {"cells": 0, "mine": None, "other": None, "verdict": None}
+    assert corridor["verdict"]["verdict"] == "worse"           # same success, lower precision
+    assert corridor["verdict"]["key"] == "precision_1m"
+    assert corridor["verdict"]["difference"] == pytest.approx(0.2 - 0.25)
+    vlp = t["sensors"][0]["compare"]                           # street only: garage missing
+    assert vlp["cells"] == 1 and vlp["mine"]["success_rate"] == pytest.approx(0.9)
+    assert vlp["other"]["avg_iterations"] == pytest.approx(9500.0)
+    mean = t["mean"]["compare"]                                # street and corridor
+    assert mean["cells"] == 2
+    assert mean["mine"]["success_rate"] == pytest.approx((0.9 + 0.5) / 2)
+    assert mean["other"]["success_rate"] == pytest.approx((0.8 + 0.5) / 2)
+    assert mean["verdict"]["verdict"] == "better"
+    assert st.verdict(mean["mine"], mean["mine"]) == {"verdict": "same", "key": None,
+                                                      "difference": 0.0}
+    md = st.table_markdown(t, "T", "B", notes=["a note"])
+    rows = [ln for ln in md.splitlines() if ln.startswith("| vlp16 |")]
+    assert rows[0].endswith("| 80.0 | 9500 | 7.0 | better (+10.0 pp success) |")
+    assert rows[1].endswith("| 20.0 | 10000 | n/a | n/a | n/a | n/a | n/a |")
+    assert rows[2].endswith("| better (+10.0 pp success) (1 of 2 cells) |")      # pooled
+    assert "| os0_128 | corridor | 4 | 50.0 | 4000 | 20.0 |" in md
+    assert "worse (-5.0 pp prec@1m)" in md and "B ours success %" in md and "a note" in md
+    with pytest.raises(ValueError, match="os0_128/corridor"):
+        st.sensor_table(CELLS, ["ours"], OTHER[:2])
+
+
+def test_settings_differences():
+    old = {"max_pairs": None, "seed": 0, "wall_s": 12.0, "methods": ["ours"]}
+    assert st.settings_differences(old, {"max_pairs": None, "seed": 0, "wall_s": 3.0,
+                                         "methods": ["ours"]}) == []
+    diff = st.settings_differences(old, {"max_pairs": 2, "seed": 0, "detector_stride": 2})
+    assert diff == ["max_pairs: None -> 2", "detector_stride: '(none)' -> 2"]
+
+
+#: The cells of the end-to-end test at test sizes (tests/test_sensor_tests.py's sizes).
+TINY = {"corridor": dataclasses.replace(SCENES["corridor"], length=14.0, junctions=1),
+        "parking_garage": dataclasses.replace(SCENES["parking_garage"], length=30.0,
+                                              modules=1)}
+E2E_CELLS = ("vlp16/parking_garage", "os0_128/corridor")
+
+
+def test_cli_end_to_end(checkpoint, tmp_path):
+    cells = [c for c in sensor_tests.SENSOR_TEST_MATRIX if c.name in E2E_CELLS]
+    data, out = tmp_path / "sensor_tests", tmp_path / "out"
+    sensor_tests.make_sensor_tests(data, pairs=1, seed=0, cells=cells, scenes=TINY,
+                                   progress=False)
+    common = [f"--data_dir={data}", f"--output_dir={out}", f"--checkpoint={checkpoint}",
+              "--methods=ours", "--max_pairs=1", "--num_points=2048", "--max_keypoints=64",
+              "--ransac_max_iterations=1000", "--detector_stride=2", "--detector_nsample=32",
+              "--noprogress"]
+    r = run_cli("evaluate_sensors", *common)
+    assert r.returncode == 0, r.stderr
+    table = json.loads((out / "sensor_table.json").read_text())
+    per_cell = {}
+    for row in table["cells"]:
+        res = json.loads((out / row["sensor"] / row["scene"] / "results.json").read_text())
+        assert row["methods"]["ours"] == st.method_figures(res, "ours")
+        per_cell[f"{row['sensor']}/{row['scene']}"] = res["ours"]
+    assert sorted(per_cell) == sorted(E2E_CELLS)
+    assert [s["sensor"] for s in table["sensors"]] == ["vlp16", "os0_128"]   # matrix order
+    mean = table["mean"]["methods"]["ours"]
+    assert mean["avg_iterations"] == pytest.approx(
+        sum(r["avg_iterations"] for r in per_cell.values()) / 2)
+    assert table["settings"]["detector_stride"] == 2
+    assert "| vlp16 | parking_garage | 1 |" in (out / "sensor_table.md").read_text()
+
+    stamp = {c: (out / c / "results.json").stat().st_mtime_ns for c in E2E_CELLS}
+    r = run_cli("evaluate_sensors", *common, f"--compare={out}", "--compare_label=A")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.count("done before, skipped") == 2
+    assert stamp == {c: (out / c / "results.json").stat().st_mtime_ns for c in E2E_CELLS}
+    table = json.loads((out / "sensor_table.json").read_text())
+    assert {row["compare"]["verdict"]["verdict"]
+            for row in table["cells"] + table["sensors"] + [table["mean"]]} == {"same"}
+
+    r = run_cli("evaluate_sensors", *[a for a in common if "detector_stride" not in a])
+    assert r.returncode == 2, r.stderr
+    assert "detector_stride: 2 -> 1" in r.stderr and "--overwrite" in r.stderr
