@@ -113,7 +113,7 @@ def run_main(main: Callable[[list[str]], int | None], resume: str = "") -> None:
             xla_options.use_loop_emitters(flags.FLAGS.xla_loop_emitters)
             enable_compilation_cache(flags.FLAGS.compilation_cache)
             return main(argv)
-        except UserError as e:
+        except (UserError, flags.Error) as e:   # flags.Error: e.g. a stray positional argument
             print(f"error: {e}", file=sys.stderr)
             sys.exit(USER_ERROR_STATUS)
         except KeyboardInterrupt:

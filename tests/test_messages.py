@@ -40,6 +40,7 @@ SUGGESTION_TARGETS = {
     "featnet_jax/sharding.py": ("train",),
     "featnet_jax/sim/completion.py": ("make_synthetic",),
     "featnet_jax/sim/generate.py": ("make_synthetic",),
+    "featnet_jax/sim/mixture.py": ("make_mixture",),                     # issue 19
     "featnet_jax/train_config.py": ("train",),
     "featnet_jax/train_loop.py": ("train",),
     "experiments/_cli.py": tuple(ENTRY_POINTS),

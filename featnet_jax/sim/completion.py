@@ -17,8 +17,22 @@ MARKER = "COMPLETE"          # written last: the dataset is finished
 SETTINGS = ".config.json"    # written first: version, seed and preset of the run
 
 
+#: ``settings["kind"]`` of a training mixture (``sim/mixture.py``; ``make_synthetic``'s have none).
+MIXTURE_KIND = "mixture"
+
+
 def resume_command(root: str | os.PathLike, settings: dict) -> str:
-    """The ``make_synthetic`` command that resumes the run of ``settings`` in ``root``."""
+    """The ``make_synthetic`` (or ``make_mixture``) command that resumes the run of
+    ``settings`` in ``root``."""
+    if settings.get("kind") == MIXTURE_KIND:
+        from featnet_jax.sim.mixture import preset_name   # lazy: it imports open3d
+
+        name = preset_name(settings.get("config"))
+        if name is None:
+            return (f"featnet_jax.sim.mixture.make_mixture({str(root)!r}, <the MixtureConfig in "
+                    f"{Path(root) / SETTINGS}>, seed={settings.get('seed')})")
+        return (f"python -m experiments.make_mixture --preset={name} "
+                f"--seed={settings.get('seed')} --out={root}")
     preset = settings.get("preset")
     names = [n for n, p in PRESETS.items() if dataclasses.asdict(p) == preset]
     if not names:   # a Preset built in Python, not one of the named presets
@@ -39,6 +53,7 @@ def unfinished_message(root: str | os.PathLike) -> str | None:
         settings = json.loads(settings_path.read_text())
     except (OSError, ValueError):
         settings = {}
-    return (f"{root}: the synthetic dataset is incomplete (no {MARKER} marker: make_synthetic "
+    tool = "make_mixture" if settings.get("kind") == MIXTURE_KIND else "make_synthetic"
+    return (f"{root}: the synthetic dataset is incomplete (no {MARKER} marker: {tool} "
             f"was interrupted); finish it with `{resume_command(root, settings)}`, which keeps "
             "what is already written and makes the rest")

@@ -37,7 +37,7 @@ from tqdm import tqdm
 from featnet_jax.errors import DatasetError, UserError
 from featnet_jax.io import write_bin
 from featnet_jax.sim import clouds, generate, layouts
-from featnet_jax.sim.completion import MARKER, SETTINGS
+from featnet_jax.sim.completion import MARKER, MIXTURE_KIND, SETTINGS
 from featnet_jax.sim.scenes import SCENES, scene_of
 from featnet_jax.sim.sensor_models import SENSORS
 from featnet_jax.sim.sensor_tests import (HAND_HELD, LIVOX_INTEGRATION_S, MIN_CLOUD_POINTS,
@@ -67,7 +67,8 @@ class Source:
 
     Attributes:
       sensor: name in ``SENSORS``; scenes: names in ``SCENES``; platform: its ``Platform``.
-      changes: ``((field, value), ...)`` applied to the catalogue's sensor.
+      changes: ``((field, value), ...)`` applied to the catalogue's sensor (the Livox's
+        ``integration_s`` is then redrawn per visit, :attr:`Randomisation.integration_s`).
       weight: relative share of the single-scan routes.
     """
     sensor: str
@@ -152,6 +153,16 @@ MIXTURE_PRESETS = {
                           cluster_pairs_per_route=4),
     "default": MixtureConfig(),
 }
+
+
+def _plain(cfg: MixtureConfig) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(cfg), sort_keys=True))
+
+
+def preset_name(config: dict | None) -> str | None:
+    """The name in :data:`MIXTURE_PRESETS` of a mixture's recorded ``config`` (its settings
+    file), or None for a config built in Python."""
+    return next((n for n, p in MIXTURE_PRESETS.items() if _plain(p) == config), None)
 
 
 def _unit_rng(seed: int, unit: int, *more: int) -> np.random.Generator:
@@ -292,7 +303,8 @@ def _run(args) -> None:
 
 def _cluster_pairs(out: str, seed: int, cfg: MixtureConfig, recs: list[dict]) -> list[int]:
     """Validation cluster pairs ``clusters/{i}_{0,1}.bin``, even = matching (one place seen on
-    both visits of a route), odd = non-matching (another route). Returns the labels."""
+    both visits of a route), odd = non-matching (a cloud of any route, the two places at least
+    :data:`NON_MATCH_DISTANCE` m apart). Returns the labels."""
     labels, i = [], 0
     cache: dict = {}
 
@@ -341,7 +353,7 @@ def _cluster_pairs(out: str, seed: int, cfg: MixtureConfig, recs: list[dict]) ->
 
 
 def _settings(seed: int, cfg: MixtureConfig) -> dict:
-    s = {"version": VERSION, "kind": "mixture", "seed": int(seed), "config": dataclasses.asdict(cfg),
+    s = {"version": VERSION, "kind": MIXTURE_KIND, "seed": int(seed), "config": _plain(cfg),
          "sources": [dataclasses.asdict(s) for s in TRAINING_SOURCES]}
     return json.loads(json.dumps(s, sort_keys=True))
 
