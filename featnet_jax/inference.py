@@ -16,6 +16,7 @@ in :mod:`featnet_jax.suppression`; this module composes them and owns the paddin
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -28,10 +29,11 @@ from featnet_jax.grouping import ball_query, group_points
 from featnet_jax.model import FeatNet, detect_all_points
 from featnet_jax.suppression import nms
 
-__all__ = ["detect_and_describe", "detect", "bucket_size", "detector_samples"]
+__all__ = ["detect_and_describe", "detect", "bucket_size", "detector_samples", "Candidates",
+           "keypoint_candidates", "describe_candidates"]
 
 
-def _select(scores, keep, beta, m):
+def select_keypoints(scores, keep, beta, m):
     """Indices of the ``m`` strongest kept points, descending; ``-inf`` scores mark padding."""
     n = scores.shape[0]
     thr = beta * jnp.max(scores)
@@ -109,9 +111,32 @@ def detector_samples(indices: jax.Array, counts: jax.Array, num: int) -> jax.Arr
     return jnp.take_along_axis(indices, pos, axis=1)
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def _detect_and_describe(variables, points, key, config: FeatNetConfig,
-                         num_valid=None) -> Features:
+class Candidates(NamedTuple):
+    """Every keypoint candidate of one cloud with its detector outputs and its ball (a pytree):
+    what :func:`detect_and_describe` computes before it selects keypoints (NMS, ``beta``, top M).
+
+    Attributes:
+      points: (C, 3) float32 candidate points, metres, in the input frame (every point, or every
+        ``config.detector_stride``-th; padded clouds: padding rows included).
+      centres: (C, 3) float32 the same points in the centred frame of ``cloud``.
+      attention: (C,) float32 detector attention (``-inf`` for padding rows).
+      orientation: (C,) float32 radians, the detector's orientation.
+      indices: (C, nsample) int32 ball of each candidate, rows into ``cloud``.
+      counts: (C,) int32 distinct points per ball.
+      cloud: (N, 3) float32 the (padded) cloud, centred.
+    """
+
+    points: jax.Array
+    centres: jax.Array
+    attention: jax.Array
+    orientation: jax.Array
+    indices: jax.Array
+    counts: jax.Array
+    cloud: jax.Array
+
+
+def _candidates(variables, points, key, config: FeatNetConfig, num_valid=None) -> Candidates:
+    """Traced body of :func:`keypoint_candidates` (rows from ``num_valid`` on are padding)."""
     points = points.astype(jnp.float32)
     valid = None
     if num_valid is not None:   # rows from num_valid on are padding (detect_and_describe)
@@ -137,19 +162,65 @@ def _detect_and_describe(variables, points, key, config: FeatNetConfig,
         cand if config.detector_stride > 1 else None)
     if valid is not None:
         attention = jnp.where(valid[cand], attention, -jnp.inf)
-    keep = nms(centres, attention, config.nms_radius, config.nms_neighbors)
-    kp, scores, mask = _select(attention, keep, config.beta, config.max_keypoints)
-    local = group_points(pc, centres[kp], idx[kp], config.radius)
-    angles, desc = FeatNet(config).apply(variables, local, counts[kp], orientation[kp], False,
-                                         config.use_rotation,
-                                         method=FeatNet.orient_and_describe)
+    return Candidates(points[cand], centres, attention, orientation, idx, counts, pc)
+
+
+def _describe_rows(variables, c: Candidates, rows, config: FeatNetConfig):
+    """Traced body of :func:`describe_candidates`."""
+    local = group_points(c.cloud, c.centres[rows], c.indices[rows], config.radius)
+    return FeatNet(config).apply(variables, local, c.counts[rows], c.orientation[rows], False,
+                                 config.use_rotation, method=FeatNet.orient_and_describe)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _detect_and_describe(variables, points, key, config: FeatNetConfig,
+                         num_valid=None) -> Features:
+    c = _candidates(variables, points, key, config, num_valid)
+    keep = nms(c.centres, c.attention, config.nms_radius, config.nms_neighbors)
+    kp, scores, mask = select_keypoints(c.attention, keep, config.beta, config.max_keypoints)
+    angles, desc = _describe_rows(variables, c, kp, config)
     m = mask[:, None]
-    return Features(keypoints=jnp.where(m, points[cand[kp]], 0.0),
+    return Features(keypoints=jnp.where(m, c.points[kp], 0.0),
                     descriptors=jnp.where(m, desc, 0.0),
                     scores=jnp.where(mask, scores, 0.0),
                     orientations=jnp.where(mask, angles, 0.0),
                     mask=mask,
                     num_valid=jnp.sum(mask, dtype=jnp.int32))
+
+
+_candidates_jit = jax.jit(_candidates, static_argnames=("config",))
+_describe_rows_jit = jax.jit(_describe_rows, static_argnames=("config",))
+
+
+def keypoint_candidates(variables: dict, points: ArrayLike, key: jax.Array | None = None,
+                        config: FeatNetConfig = FeatNetConfig(), pad: bool = True
+                        ) -> Candidates:
+    """The first half of :func:`detect_and_describe`: every candidate's attention, orientation
+    and ball, before NMS, ``beta`` and the top M (so that several keypoint budgets can be
+    selected from one detector pass; ``benchmarks/keypoint_budget.py``).
+
+    Args/raises as :func:`detect_and_describe` (a concrete cloud is padded to
+    :func:`bucket_size` points; padding candidates have ``attention == -inf``).
+
+    Returns:
+      :class:`Candidates`. ``nms(c.centres, c.attention, r)``, the ``beta`` threshold and the
+      strongest M, then :func:`describe_candidates` on those rows, give
+      :func:`detect_and_describe`'s keypoints (``c.points[rows]``) and descriptors.
+    """
+    points = _check_points(points, config, "keypoint_candidates")
+    n = points.shape[0]
+    if pad and not isinstance(points, jax.core.Tracer) and bucket_size(n) != n:
+        padded = jnp.pad(jnp.asarray(points, jnp.float32), ((0, bucket_size(n) - n), (0, 0)))
+        return _candidates_jit(variables, padded, key, config, jnp.int32(n))
+    return _candidates_jit(variables, points, key, config)
+
+
+def describe_candidates(variables: dict, candidates: Candidates, rows: ArrayLike,
+                        config: FeatNetConfig = FeatNetConfig()) -> tuple[jax.Array, jax.Array]:
+    """The descriptors of the candidates ``rows (K,) int32`` (rows of ``candidates``), each
+    cluster rotated into the detector's orientation, as :func:`detect_and_describe` describes
+    its keypoints. Returns ``(angles (K,) radians, descriptors (K, d) unit)``."""
+    return _describe_rows_jit(variables, candidates, jnp.asarray(rows, jnp.int32), config)
 
 
 def _check_points(points, config: FeatNetConfig, what: str):

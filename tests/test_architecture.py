@@ -42,7 +42,7 @@ _FUNCTION_NODES = (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)
 LAYERS = (
     ("foundation", ("featnet_jax.errors", "featnet_jax.config", "featnet_jax.geometry",
                     "featnet_jax.features", "featnet_jax.acceptance", "featnet_jax.allocator",
-                    "featnet_jax.xla_options")),
+                    "featnet_jax.xla_options", "featnet_jax.keypoint_budget")),
     ("operations and files", ("featnet_jax.sampling", "featnet_jax.grouping",
                               "featnet_jax.suppression", "featnet_jax.orientation",
                               "featnet_jax.packing", "featnet_jax.layers", "featnet_jax.loss",

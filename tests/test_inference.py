@@ -8,8 +8,10 @@ from scipy.spatial import cKDTree
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.errors import PointCloudError
 from featnet_jax.grouping import ball_query, group_points
-from featnet_jax.inference import _detect_and_describe, bucket_size, detect, detect_and_describe
+from featnet_jax.inference import (_detect_and_describe, bucket_size, describe_candidates, detect,
+                                   detect_and_describe, keypoint_candidates, select_keypoints)
 from featnet_jax.model import FeatNet
+from featnet_jax.suppression import nms
 from test_suppression import nms_reference
 
 # beta = 0.5 (paper 0.01) so that the attention threshold really removes points here
@@ -163,6 +165,28 @@ def test_padding_to_a_bucket_leaves_the_result(variables, n, extent):
         assert bucket_size(m) == bucket_size(n)
         detect_and_describe(variables, _cloud(m, m, extent), config=CFG)
     assert _detect_and_describe._cache_size() == compiled
+
+
+def test_candidates_then_selection_equals_detect_and_describe(variables):
+    """keypoint_candidates + nms + select_keypoints + describe_candidates (the study of
+    benchmarks/keypoint_budget.py) gives detect_and_describe's keypoints and descriptors, on a
+    padded cloud; and NMS at a larger radius keeps a subset (what the study's cache relies on)."""
+    p = _cloud(8, 1900)
+    c = keypoint_candidates(variables, p, config=CFG)
+    assert c.points.shape[0] == bucket_size(1900)
+    assert np.isneginf(np.asarray(c.attention)[1900:]).all()
+    keep = nms(c.centres, c.attention, CFG.nms_radius, CFG.nms_neighbors)
+    rows, scores, mask = select_keypoints(c.attention, keep, CFG.beta, CFG.max_keypoints)
+    angles, desc = describe_candidates(variables, c, rows, CFG)
+    f = detect_and_describe(variables, p, config=CFG)
+    np.testing.assert_array_equal(np.asarray(mask), np.asarray(f.mask))
+    m = np.asarray(mask)
+    np.testing.assert_array_equal(np.asarray(c.points)[np.asarray(rows)][m],
+                                  np.asarray(f.keypoints)[m])
+    np.testing.assert_allclose(np.asarray(desc)[m], np.asarray(f.descriptors)[m], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(angles)[m], np.asarray(f.orientations)[m], atol=1e-5)
+    wide = np.asarray(nms(c.centres, c.attention, 2 * CFG.nms_radius, CFG.nms_neighbors))
+    assert wide.sum() < np.asarray(keep).sum() and not (wide & ~np.asarray(keep)).any()
 
 
 def test_bad_input_errors(variables):

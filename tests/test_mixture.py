@@ -450,7 +450,7 @@ def test_unfinished_mixture_says_how_to_resume(made, tmp_path):
     assert "make_mixture was interrupted" in msg and "make_synthetic" not in msg
     assert "make_mixture(" in msg                     # CFG is not a named preset
     named = json.loads((Path(root) / SETTINGS).read_text())
-    named["config"] = mx._plain(mx.MIXTURE_PRESETS["tiny"])
+    named["config"] = mx.plain_config(mx.MIXTURE_PRESETS["tiny"])
     (partial / SETTINGS).write_text(json.dumps(named))
     assert (f"python -m experiments.make_mixture --preset=tiny --seed={named['seed']} "
             f"--out={partial}") in unfinished_message(partial)

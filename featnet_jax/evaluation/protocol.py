@@ -142,13 +142,8 @@ def evaluate_pair(points1: np.ndarray, points2: np.ndarray, T_2to1: np.ndarray,
       first cloud.
     """
     records = []
-    i1 = metrics.threshold_index(thresholds, 1.0)
     for method in methods:
-        mid = METHOD_ORDER.index(method)
-        ss = np.random.SeedSequence(list(rng_seed) + [mid])
-        s_rng, s_key = ss.spawn(2)
-        rng = np.random.default_rng(s_rng)
-        k_ransac = jax.random.PRNGKey(int(s_key.generate_state(1)[0]))
+        rng, k_ransac = method_streams(rng_seed, method)
         if warm is not None and method not in warm:
             _block(compute_features(method, points1, variables, config,
                                     np.random.default_rng(0), None, baseline_config))
@@ -159,35 +154,60 @@ def evaluate_pair(points1: np.ndarray, points2: np.ndarray, T_2to1: np.ndarray,
         f2 = _block(compute_features(method, points2, variables, config, rng, None,
                                      baseline_config))
         t1 = time.perf_counter()
-        if match_direction == "1to2":
-            res = jax.block_until_ready(register_features(f1, f2, k_ransac, ransac_config))
-            T_est = np.linalg.inv(np.asarray(res.transform, np.float64))
-        elif match_direction == "2to1":
-            res = jax.block_until_ready(register_features(f2, f1, k_ransac, ransac_config))
-            T_est = np.asarray(res.transform, np.float64)
-        else:
-            raise ValueError(f"match_direction {match_direction!r}: choose one of "
-                             f"{', '.join(MATCH_DIRECTIONS)}")
-        t2 = time.perf_counter()
-        e_t, e_r = rte(T_est, T_2to1), rre_deg(T_est, T_2to1)
-        kp1, d1 = valid_rows(f1)
-        kp2, d2 = valid_rows(f2)
-        n_ov, correct = metrics.keypoint_precision(kp1, d1, kp2, d2, points2, T_2to1, thresholds)
-        records.append({
-            "method": method,
-            "success": bool(res.success) and metrics.is_success(e_t, e_r),
-            "model_found": bool(res.success),
-            "rte": e_t, "rre": e_r,
-            "iterations": int(res.iterations),
-            "num_inliers": int(res.num_inliers),
-            "num_matches": int(res.num_matches),
-            "keypoints1": int(len(kp1)), "keypoints2": int(len(kp2)),
-            "n_overlap": n_ov, "correct": correct,
-            "correct_1m": int(correct[i1]),
-            "precision_1m": float(correct[i1] / n_ov) if n_ov else float("nan"),
-            "time_per_cloud_s": (t1 - t0) / 2, "ransac_s": t2 - t1,
-        })
+        rec = register_and_score(f1, f2, points2, T_2to1, k_ransac, ransac_config, thresholds,
+                                 match_direction)
+        records.append({"method": method, **rec, "time_per_cloud_s": (t1 - t0) / 2})
     return records
+
+
+def method_streams(rng_seed: Sequence[int], method: str) -> tuple[np.random.Generator, jax.Array]:
+    """The random streams of ``method`` on one pair: ``(rng`` of the sampling baselines, RANSAC
+    key``)``, from ``rng_seed + [the method's index in METHOD_ORDER]``."""
+    ss = np.random.SeedSequence(list(rng_seed) + [METHOD_ORDER.index(method)])
+    s_rng, s_key = ss.spawn(2)
+    return (np.random.default_rng(s_rng),
+            jax.random.PRNGKey(int(s_key.generate_state(1)[0])))
+
+
+def register_and_score(f1: Features, f2: Features, points2: np.ndarray, T_2to1: np.ndarray,
+                       key: jax.Array, ransac_config: RansacConfig,
+                       thresholds: np.ndarray = metrics.DEFAULT_THRESHOLDS,
+                       match_direction: str = MATCH_DIRECTIONS[0]) -> dict[str, Any]:
+    """Steps 3-4 of the protocol for one pair's features (see :func:`evaluate_pair`): matching
+    and RANSAC in ``match_direction`` with ``key``, RTE / RRE against ``T_2to1``, success and
+    the Fig. 4 precision counts (``points2 (N2, 3)``: all of cloud 2, for the overlap test).
+
+    Returns the record fields of :func:`evaluate_pair` but ``method`` and ``time_per_cloud_s``.
+    """
+    t1 = time.perf_counter()
+    if match_direction == "1to2":
+        res = jax.block_until_ready(register_features(f1, f2, key, ransac_config))
+        T_est = np.linalg.inv(np.asarray(res.transform, np.float64))
+    elif match_direction == "2to1":
+        res = jax.block_until_ready(register_features(f2, f1, key, ransac_config))
+        T_est = np.asarray(res.transform, np.float64)
+    else:
+        raise ValueError(f"match_direction {match_direction!r}: choose one of "
+                         f"{', '.join(MATCH_DIRECTIONS)}")
+    t2 = time.perf_counter()
+    e_t, e_r = rte(T_est, T_2to1), rre_deg(T_est, T_2to1)
+    kp1, d1 = valid_rows(f1)
+    kp2, d2 = valid_rows(f2)
+    n_ov, correct = metrics.keypoint_precision(kp1, d1, kp2, d2, points2, T_2to1, thresholds)
+    i1 = metrics.threshold_index(thresholds, 1.0)
+    return {
+        "success": bool(res.success) and metrics.is_success(e_t, e_r),
+        "model_found": bool(res.success),
+        "rte": e_t, "rre": e_r,
+        "iterations": int(res.iterations),
+        "num_inliers": int(res.num_inliers),
+        "num_matches": int(res.num_matches),
+        "keypoints1": int(len(kp1)), "keypoints2": int(len(kp2)),
+        "n_overlap": n_ov, "correct": correct,
+        "correct_1m": int(correct[i1]),
+        "precision_1m": float(correct[i1] / n_ov) if n_ov else float("nan"),
+        "ransac_s": t2 - t1,
+    }
 
 
 # ------------------------------------------------------------------------------ the loop

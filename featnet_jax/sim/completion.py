@@ -11,6 +11,7 @@ import json
 import os
 from pathlib import Path
 
+from featnet_jax.sim.mixture_presets import preset_name as mixture_preset_name
 from featnet_jax.sim.presets import PRESETS
 
 MARKER = "COMPLETE"          # written last: the dataset is finished
@@ -25,9 +26,7 @@ def resume_command(root: str | os.PathLike, settings: dict) -> str:
     """The ``make_synthetic`` (or ``make_mixture``) command that resumes the run of
     ``settings`` in ``root``."""
     if settings.get("kind") == MIXTURE_KIND:
-        from featnet_jax.sim.mixture import preset_name   # lazy: it imports open3d
-
-        name = preset_name(settings.get("config"))
+        name = mixture_preset_name(settings.get("config"))
         if name is None:
             return (f"featnet_jax.sim.mixture.make_mixture({str(root)!r}, <the MixtureConfig in "
                     f"{Path(root) / SETTINGS}>, seed={settings.get('seed')})")
