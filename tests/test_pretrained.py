@@ -249,3 +249,31 @@ def test_export_weights_cli_name(tmp_path):
     loaded, cfg = pretrained.load_named("weak", directory=out)
     _assert_trees_equal(loaded, v)
     assert cfg == TINY and read_metadata(out / "weak.msgpack")["step"] == 5
+
+
+def test_mixture_weights_register_a_hand_held_scan_pair():
+    """The shipped ``mixture`` weights (issue 19) are a trained model, not a copy of the
+    default: different parameters, and they register a simulated hand-held OS0-128 pair in an
+    indoor hall (the per-sensor test sets' kind of pair, another seed) within the paper's success
+    bounds."""
+    if "mixture" not in pretrained.available_weights():
+        pytest.skip("no mixture weights shipped in featnet_jax/weights/")
+    import dataclasses as dc
+
+    from featnet_jax import pipeline
+    from featnet_jax.evaluation.metrics import is_success
+    from featnet_jax.geometry import rre_deg, rte
+    from featnet_jax.sim.scenes import SCENES
+    from featnet_jax.sim.sensor_tests import HAND_HELD, Cell, _scan_pair, pair_transform
+
+    v, cfg = pretrained.load_named("mixture")
+    d, _ = pretrained.load_named("default")
+    assert any(not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in
+               zip(jax.tree_util.tree_leaves(v), jax.tree_util.tree_leaves(d)))
+    cell = Cell("os0_128", "indoor_hall", dc.replace(HAND_HELD, baselines=(2.0, 3.0)))
+    (a, b), _ = _scan_pair(cell, SCENES["indoor_hall"], seed=123, pair=0)
+    T_gt = pair_transform(a[1], a[2], b[1], b[2])     # maps b into a
+    r = pipeline.register(b[0][:, :3].astype(np.float64), a[0][:, :3].astype(np.float64), v, cfg)
+    assert r.success, r.failure
+    assert is_success(rte(r.transform, T_gt), rre_deg(r.transform, T_gt)), (
+        rte(r.transform, T_gt), rre_deg(r.transform, T_gt))
