@@ -297,6 +297,21 @@ def _init_worker(parent: int) -> None:
             os._exit(0)
 
 
+def run_units(run, todo: list, workers: int, bar) -> None:
+    """``run(unit)`` for every unit of ``todo``: in a fork pool of ``workers`` processes (set up
+    by :func:`_init_worker`) when there are more than one of both, else in this process; ``bar``
+    (a tqdm bar) advanced once per finished unit. Each unit writes its own files and record."""
+    if workers > 1 and len(todo) > 1:
+        ctx = mp.get_context("fork")
+        with ctx.Pool(min(workers, len(todo)), _init_worker, (os.getpid(),)) as pool:
+            for _ in pool.imap_unordered(run, todo):
+                bar.update()
+    else:
+        for u in todo:
+            run(u)
+            bar.update()
+
+
 def _config(job: Job) -> dict:
     return {"version": VERSION, "seed": job.seed, "preset": dataclasses.asdict(job.preset)}
 
@@ -332,15 +347,7 @@ def generate(out: str, preset: Preset, seed: int, workers: int = 2, progress: bo
         if not todo:
             continue
         bar = tqdm(total=len(units), initial=len(units) - len(todo), desc=name, disable=not progress)
-        if workers > 1 and len(todo) > 1:
-            ctx = mp.get_context("fork")
-            with ctx.Pool(min(workers, len(todo)), _init_worker, (os.getpid(),)) as pool:
-                for _ in pool.imap_unordered(_run, todo):
-                    bar.update()
-        else:
-            for u in todo:
-                _run(u)
-                bar.update()
+        run_units(_run, todo, workers, bar)
         bar.close()
     summary = _write_indices(job)
     summary["seconds"] = round(time.time() - t0, 1)

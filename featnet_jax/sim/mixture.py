@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing as mp
 import os
 import time
 from pathlib import Path
@@ -322,15 +321,7 @@ def make_mixture(out: str | os.PathLike, cfg: MixtureConfig = MixtureConfig(), s
             if not os.path.exists(_record(out, f"route_{u[1]:04d}"))]
     with tqdm(total=len(units), initial=len(units) - len(todo), desc="mixture routes",
               unit="route", disable=not progress) as bar:
-        if workers > 1 and len(todo) > 1:
-            ctx = mp.get_context("fork")
-            with ctx.Pool(min(workers, len(todo)), generate._init_worker, (os.getpid(),)) as pool:
-                for _ in pool.imap_unordered(_run, todo):
-                    bar.update()
-        else:
-            for u in todo:
-                _run(u)
-                bar.update()
+        generate.run_units(_run, todo, workers, bar)
     recs = [dict(np.load(_record(out, f"route_{u[1]:04d}"))) for u in units]
     rels = [str(x) for r in recs for x in r["rels"]]
     centres = np.concatenate([r["centres"] for r in recs])
