@@ -168,3 +168,15 @@ def inference_config_from_flags(config):
     f = flags.FLAGS
     return inference_config(config, f.nms_radius, f.beta, f.max_keypoints, f.matmul_dtype,
                             f.detector_nsample, f.detector_stride)
+
+
+def parse_methods(text: str, valid, flag: str) -> list[str]:
+    """The names of the comma-separated value ``text`` of the flag ``flag`` (e.g.
+    ``"--methods"``), in order without repeats; ``UserError`` naming the flag for an unknown
+    name or none."""
+    ms = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in ms if m not in valid]
+    if not ms or bad:
+        raise UserError(f"{flag}: unknown {bad or '(none given)'}; choose from "
+                        f"{', '.join(valid)}")
+    return list(dict.fromkeys(ms))

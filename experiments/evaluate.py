@@ -40,7 +40,8 @@ import warnings
 
 from absl import flags, logging
 
-from experiments._cli import define_model_flags, inference_config_from_flags, run_main
+from experiments._cli import (define_model_flags, inference_config_from_flags, parse_methods,
+                             run_main)
 from featnet_jax.config import FeatNetConfig, ransac_config
 from featnet_jax.datasets import get_dataset
 from featnet_jax.errors import UserError
@@ -76,12 +77,7 @@ flags.DEFINE_bool("progress", True, "Show a progress bar.")
 
 
 def _methods(valid):
-    ms = [m.strip() for m in FLAGS.methods.split(",") if m.strip()]
-    bad = [m for m in ms if m not in valid]
-    if not ms or bad:
-        raise UserError(f"--methods: unknown {bad or '(none given)'}; choose from "
-                        f"{', '.join(valid)}")
-    return list(dict.fromkeys(ms))
+    return parse_methods(FLAGS.methods, valid, "--methods")
 
 
 def main(argv):
@@ -126,16 +122,9 @@ def main(argv):
                                              FLAGS.max_pairs, pairs_csv=out("pairs.csv"),
                                              progress=FLAGS.progress)
     wall = time.perf_counter() - t0
-    setting_dict = {"dataset": FLAGS.dataset, "data_dir": FLAGS.data_dir, "methods": methods,
-                    "weights": wname, "trials": trials, "seed": FLAGS.seed,
-                    "max_pairs": FLAGS.max_pairs, "num_points": FLAGS.num_points,
-                    "rotate": FLAGS.rotate, "match_direction": FLAGS.match_direction,
-                    "nms_radius": config.nms_radius, "beta": config.beta,
-                    "matmul_dtype": config.matmul_dtype,
-                    "detector_nsample": config.detector_nsample,
-                    "detector_stride": config.detector_stride,
-                    "max_keypoints": config.max_keypoints, "ransac_threshold": rcfg.threshold,
-                    "ransac_max_iterations": rcfg.max_iterations, "wall_s": wall}
+    setting_dict = {**report.registration_settings(FLAGS.dataset, FLAGS.data_dir, methods, wname,
+                                                   settings, FLAGS.max_pairs, config, rcfg),
+                    "wall_s": wall}
     print(report.write_registration_report(FLAGS.output_dir, results, setting_dict))
     files = ("results.json", "results.md", "pairs.csv", "precision.png")
     print(f"written: {', '.join(out(f) for f in files)} ({wall:.1f} s)")

@@ -36,7 +36,8 @@ from typing import Any
 
 from absl import flags, logging
 
-from experiments._cli import define_model_flags, inference_config_from_flags, run_main
+from experiments._cli import (define_model_flags, inference_config_from_flags, parse_methods,
+                             run_main)
 from featnet_jax.config import FeatNetConfig, RansacConfig, ransac_config
 from featnet_jax.datasets import get_dataset
 from featnet_jax.errors import UserError
@@ -87,12 +88,7 @@ MAX_LISTED = 5
 
 
 def _methods() -> list[str]:
-    ms = [m.strip() for m in FLAGS.methods.split(",") if m.strip()]
-    bad = [m for m in ms if m not in METHODS]
-    if not ms or bad:
-        raise UserError(f"--methods: unknown {bad or '(none given)'}; choose from "
-                        f"{', '.join(METHODS)}")
-    return list(dict.fromkeys(ms))
+    return parse_methods(FLAGS.methods, list(METHODS), "--methods")
 
 
 def _chosen(values: list[str] | None, found: list[str], flag: str) -> set[str] | None:
@@ -244,14 +240,8 @@ def main(argv):
                                           trials=FLAGS.trials, seed=FLAGS.seed,
                                           match_direction=FLAGS.match_direction)
     # the keys and values experiments.evaluate writes to settings.json
-    base = {"dataset": "synthetic", "data_dir": None, "methods": methods, "weights": wname,
-            "trials": FLAGS.trials, "seed": FLAGS.seed, "max_pairs": FLAGS.max_pairs,
-            "num_points": FLAGS.num_points, "rotate": FLAGS.rotate,
-            "match_direction": FLAGS.match_direction, "nms_radius": config.nms_radius,
-            "beta": config.beta, "matmul_dtype": config.matmul_dtype,
-            "detector_nsample": config.detector_nsample,
-            "detector_stride": config.detector_stride, "max_keypoints": config.max_keypoints,
-            "ransac_threshold": rcfg.threshold, "ransac_max_iterations": rcfg.max_iterations}
+    base = report.registration_settings("synthetic", None, methods, wname, eval_settings,
+                                        FLAGS.max_pairs, config, rcfg)
     plan = []
     for cell in cells:
         settings = {**base, "data_dir": os.path.abspath(cell)}

@@ -208,11 +208,7 @@ def keypoint_candidates(variables: dict, points: ArrayLike, key: jax.Array | Non
       :func:`detect_and_describe`'s keypoints (``c.points[rows]``) and descriptors.
     """
     points = _check_points(points, config, "keypoint_candidates")
-    n = points.shape[0]
-    if pad and not isinstance(points, jax.core.Tracer) and bucket_size(n) != n:
-        padded = jnp.pad(jnp.asarray(points, jnp.float32), ((0, bucket_size(n) - n), (0, 0)))
-        return _candidates_jit(variables, padded, key, config, jnp.int32(n))
-    return _candidates_jit(variables, points, key, config)
+    return _padded_call(_candidates_jit, variables, points, key, config, pad)
 
 
 def describe_candidates(variables: dict, candidates: Candidates, rows: ArrayLike,
@@ -221,6 +217,16 @@ def describe_candidates(variables: dict, candidates: Candidates, rows: ArrayLike
     cluster rotated into the detector's orientation, as :func:`detect_and_describe` describes
     its keypoints. Returns ``(angles (K,) radians, descriptors (K, d) unit)``."""
     return _describe_rows_jit(variables, candidates, jnp.asarray(rows, jnp.int32), config)
+
+
+def _padded_call(fn, variables: dict, points, key, config: FeatNetConfig, pad: bool):
+    """``fn(variables, points, key, config[, n])``: a concrete cloud of ``n`` points padded to
+    :func:`bucket_size` rows first when ``pad`` (``fn`` masks the rows from ``n`` on)."""
+    n = points.shape[0]
+    if pad and not isinstance(points, jax.core.Tracer) and bucket_size(n) != n:
+        padded = jnp.pad(jnp.asarray(points, jnp.float32), ((0, bucket_size(n) - n), (0, 0)))
+        return fn(variables, padded, key, config, jnp.int32(n))
+    return fn(variables, points, key, config)
 
 
 def _check_points(points, config: FeatNetConfig, what: str):
@@ -285,11 +291,7 @@ def detect_and_describe(variables: dict, points: ArrayLike, key: jax.Array | Non
       PointCloudError: wrong shape, too few points, or non-finite coordinates.
     """
     points = _check_points(points, config, "detect_and_describe")
-    n = points.shape[0]
-    if pad and not isinstance(points, jax.core.Tracer) and bucket_size(n) != n:
-        padded = jnp.pad(jnp.asarray(points, jnp.float32), ((0, bucket_size(n) - n), (0, 0)))
-        return _detect_and_describe(variables, padded, key, config, jnp.int32(n))
-    return _detect_and_describe(variables, points, key, config)
+    return _padded_call(_detect_and_describe, variables, points, key, config, pad)
 
 
 def detect(variables: dict, points: ArrayLike, key: jax.Array | None = None,

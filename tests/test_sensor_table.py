@@ -150,3 +150,27 @@ def test_cli_end_to_end(checkpoint, tmp_path):
     r = run_cli("evaluate_sensors", *[a for a in common if "detector_stride" not in a])
     assert r.returncode == 2, r.stderr
     assert "detector_stride: 2 -> 1" in r.stderr and "--overwrite" in r.stderr
+
+
+def test_methods_flag_and_data_dir_are_checked(tmp_path):
+    """One parser of --methods for evaluate and evaluate_sensors: order kept, repeats dropped,
+    an unknown or empty value a one-line UserError naming the flag and the choices."""
+    from experiments._cli import parse_methods
+    from featnet_jax.errors import UserError
+
+    assert parse_methods(" ours, iss_fpfh,ours ", ["ours", "iss_fpfh"], "--methods") == [
+        "ours", "iss_fpfh"]
+    for bad in ("ours,nope", " , "):
+        with pytest.raises(UserError, match=r"--methods: unknown .*choose from ours, iss_fpfh"):
+            parse_methods(bad, ["ours", "iss_fpfh"], "--methods")
+    r = run_cli("evaluate_sensors", f"--data_dir={tmp_path}", f"--output_dir={tmp_path / 'o'}",
+                "--methods=ours,nope")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "--methods: unknown ['nope']" in r.stderr, r.stderr
+    r = run_cli("evaluate_sensors", f"--data_dir={tmp_path / 'missing'}",
+                f"--output_dir={tmp_path / 'o'}", "--methods=ours")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "no such folder" in r.stderr, r.stderr
+    r = run_cli("evaluate_sensors", f"--data_dir={tmp_path}", f"--output_dir={tmp_path / 'o'}",
+                "--methods=ours")                           # a folder without cells
+    assert r.returncode == 2 and "no finished sensor test cell" in r.stderr, r.stderr

@@ -56,6 +56,22 @@ def write_descriptor_report(out_dir: str | os.PathLike, results: Mapping[str, Ma
     return md
 
 
+def registration_settings(dataset: str, data_dir: str, methods, weights: str | None,
+                          eval_settings, max_pairs: int | None, config, ransac) -> dict[str, Any]:
+    """What a registration evaluation ran, as ``settings.json`` records it (``experiments.evaluate``
+    and ``experiments.evaluate_sensors`` write the same keys, so each reads the other's folders):
+    ``eval_settings`` a ``protocol.EvalSettings``, ``config`` the ``FeatNetConfig`` used,
+    ``ransac`` the ``RansacConfig``."""
+    return {"dataset": dataset, "data_dir": data_dir, "methods": list(methods),
+            "weights": weights, "trials": eval_settings.trials, "seed": eval_settings.seed,
+            "max_pairs": max_pairs, "num_points": eval_settings.num_points,
+            "rotate": eval_settings.rotate, "match_direction": eval_settings.match_direction,
+            "nms_radius": config.nms_radius, "beta": config.beta,
+            "matmul_dtype": config.matmul_dtype, "detector_nsample": config.detector_nsample,
+            "detector_stride": config.detector_stride, "max_keypoints": config.max_keypoints,
+            "ransac_threshold": ransac.threshold, "ransac_max_iterations": ransac.max_iterations}
+
+
 def write_registration_report(out_dir: str | os.PathLike,
                               results: Mapping[str, Mapping[str, Any]],
                               settings: Mapping[str, Any]) -> str:

@@ -64,34 +64,34 @@ def method_figures(results: Results | None, method: str) -> dict[str, Any] | Non
             **{k: _value(r.get(k)) for k in TABLE_KEYS}}
 
 
-def pooled_figures(figures: Sequence[Figures | None]) -> dict[str, Any] | None:
-    """Figures of several cells of one method pooled, each cell weighted by its ``num_pairs``:
-    ``sum_c n_c x_c / sum_c n_c`` over the cells with a value of ``x``; ``num_pairs`` summed,
-    ``cells`` counted. None when no cell has figures."""
+def _combined(figures: Sequence[Figures | None], by_pairs: bool) -> dict[str, Any] | None:
+    """Each key of :data:`TABLE_KEYS` averaged over the cells with a value, each cell weighted
+    by its ``num_pairs`` (``by_pairs``) or equally; ``num_pairs`` summed, ``cells`` counted.
+    None when no cell has figures."""
     figures = [f for f in figures if f is not None]
     if not figures:
         return None
     out: dict[str, Any] = {"cells": len(figures),
                            "num_pairs": sum(int(f["num_pairs"]) for f in figures)}
     for k in TABLE_KEYS:
-        have = [(int(f["num_pairs"]), f[k]) for f in figures if _value(f.get(k)) is not None]
+        have = [(int(f["num_pairs"]) if by_pairs else 1, f[k]) for f in figures
+                if _value(f.get(k)) is not None]
         weight = sum(n for n, _ in have)
         out[k] = sum(n * x for n, x in have) / weight if weight else None
     return out
 
 
+def pooled_figures(figures: Sequence[Figures | None]) -> dict[str, Any] | None:
+    """Figures of several cells of one method pooled, each cell weighted by its ``num_pairs``:
+    ``sum_c n_c x_c / sum_c n_c`` over the cells with a value of ``x``; ``num_pairs`` summed,
+    ``cells`` counted. None when no cell has figures."""
+    return _combined(figures, by_pairs=True)
+
+
 def mean_figures(figures: Sequence[Figures | None]) -> dict[str, Any] | None:
     """Figures of several cells of one method averaged with equal weights (the mean over
     cells), each over the cells with a value; ``num_pairs`` summed, ``cells`` counted."""
-    figures = [f for f in figures if f is not None]
-    if not figures:
-        return None
-    out: dict[str, Any] = {"cells": len(figures),
-                           "num_pairs": sum(int(f["num_pairs"]) for f in figures)}
-    for k in TABLE_KEYS:
-        have = [f[k] for f in figures if _value(f.get(k)) is not None]
-        out[k] = sum(have) / len(have) if have else None
-    return out
+    return _combined(figures, by_pairs=False)
 
 
 def verdict(mine: Figures | None, other: Figures | None) -> dict[str, Any] | None:
