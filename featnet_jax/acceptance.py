@@ -102,3 +102,134 @@ def rejection_reason(evidence: Evidence, statistic: str = ACCEPT_STATISTIC,
             f"iterations{cap}, against {evidence.null_inliers} by chance (the matches randomly "
             f"re-paired); the calibrated rule needs {statistic} >= {threshold:g}, here "
             f"{value:g} (clouds of different places score below it): the clouds may not overlap")
+
+
+# ---------------------------------------------------------------------------------------------
+# The trust rule across sensors and scenes (issue 26): the evidence of featnet_jax.verification
+# beside the chance consensus, calibrated with wrong-but-overlapping (aliased) pairs in the data.
+# ---------------------------------------------------------------------------------------------
+
+#: The statistics of :class:`TrustEvidence` a trust rule may bound, with their direction: +1 when
+#: larger is more trustworthy (the rule needs ``value >= threshold``), -1 when smaller is
+#: (``value <= threshold``).
+TRUST_STATISTICS: dict[str, int] = {
+    "inlier_excess": +1,     # keypoint inliers of the answer beyond the chance consensus
+    "mode_lead": +1,         # inliers of the answer minus those of the best distinct mode
+    "mode_ratio": -1,        # best distinct mode's inliers / the answer's
+    "inlier_spread": +1,     # minor-axis spread of the inliers in x-y, metres
+    "fitness": +1,           # share of source points within 1 m of the target after ICP
+    "fitness_gain": -1,      # ICP's fitness minus RANSAC's: RANSAC's estimate was off
+    "icp_shift_m": -1,       # how far the dense clouds' ICP moved RANSAC's estimate, metres
+    "icp_shift_deg": -1,     # ... and degrees
+}
+
+
+class TrustEvidence(NamedTuple):
+    """What the trust rule judges an answer by (:func:`trust_evidence`).
+
+    Attributes:
+      answer: ``"ransac"`` (RANSAC's transform) or ``"icp"`` (ICP's, ``register --icp``).
+      num_inliers: putative matches within the RANSAC threshold under the answer.
+      num_matches: putative matches.
+      null_inliers: the pair's chance consensus.
+      second_inliers: inliers of the best distinct RANSAC mode
+        (:func:`featnet_jax.verification.distinct_mode`).
+      inlier_spread: metres, :func:`featnet_jax.verification.inlier_spread` of RANSAC's inliers.
+      fitness_ransac, fitness_icp: dense overlap under RANSAC's and ICP's transform.
+      icp_shift_m, icp_shift_deg: how far ICP moved RANSAC's estimate.
+    """
+
+    answer: str
+    num_inliers: int
+    num_matches: int
+    null_inliers: int
+    second_inliers: int
+    inlier_spread: float
+    fitness_ransac: float
+    fitness_icp: float
+    icp_shift_m: float
+    icp_shift_deg: float
+
+    def statistic(self, name: str) -> float:
+        """The value of the statistic ``name`` of :data:`TRUST_STATISTICS`."""
+        if name == "inlier_excess":
+            return float(self.num_inliers - self.null_inliers)
+        if name == "mode_lead":
+            return float(self.num_inliers - self.second_inliers)
+        if name == "mode_ratio":
+            return self.second_inliers / max(self.num_inliers, 1)
+        if name == "fitness":
+            return self.fitness_icp
+        if name == "fitness_gain":
+            return self.fitness_icp - self.fitness_ransac
+        return float(getattr(self, name))
+
+
+def icp_answer(fitness_ransac: float, fitness_icp: float) -> str:
+    """Which transform ``register --icp`` answers with: ICP's when its dense fitness is not
+    below RANSAC's (however far it moved: the trust rule then judges that answer), else
+    RANSAC's."""
+    return "icp" if fitness_icp >= fitness_ransac else "ransac"
+
+
+def trust_evidence(num_inliers: int, num_matches: int, null_inliers: int, verification,
+                   answer: str = "ransac") -> TrustEvidence:
+    """:class:`TrustEvidence` of RANSAC's (``answer="ransac"``, ``num_inliers`` its inliers) or
+    ICP's answer (``"icp"``: the matches ICP's transform explains) from a
+    :class:`featnet_jax.verification.Verification`."""
+    v = verification
+    n = v.icp_inliers if answer == "icp" else num_inliers
+    return TrustEvidence(answer, int(n), int(num_matches), int(null_inliers),
+                         int(v.second_inliers), float(v.inlier_spread), float(v.fitness_ransac),
+                         float(v.fitness_icp), float(v.icp_shift_m), float(v.icp_shift_deg))
+
+
+def evidence_of_record(record: dict, mode: str = "ransac") -> TrustEvidence:
+    """:class:`TrustEvidence` of one JSON line of ``benchmarks/trust_calibration.py``, for the
+    answer of ``register`` (``mode="ransac"``) or of ``register --icp`` (``"icp"``)."""
+    r = record
+    answer = icp_answer(r["fitness_ransac"], r["fitness_icp"]) if mode == "icp" else "ransac"
+    n = r["icp_inliers"] if answer == "icp" else r["num_inliers"]
+    return TrustEvidence(answer, n, r["num_matches"], r["null_inliers"], r["second_inliers"],
+                         r["inlier_spread"], r["fitness_ransac"], r["fitness_icp"],
+                         r["icp_shift_m"], r["icp_shift_deg"])
+
+
+#: The trust rule: every bound must hold (``name: threshold``; the direction per
+#: :data:`TRUST_STATISTICS`). Placeholder until calibrated.
+TRUST_RULE: dict[str, float] = {"inlier_excess": 16}
+
+
+def trust_failure(evidence: TrustEvidence, rule: dict[str, float] | None = None) -> str | None:
+    """Why ``evidence`` fails ``rule`` (default :data:`TRUST_RULE`), as one line for the user
+    naming the first bound that fails, or None when every bound holds."""
+    rule = TRUST_RULE if rule is None else rule
+    for name, t in rule.items():
+        v = evidence.statistic(name)
+        if (v >= t) if TRUST_STATISTICS[name] > 0 else (v <= t):
+            continue
+        return _why(evidence, name, v, t)
+    return None
+
+
+def _why(e: TrustEvidence, name: str, v: float, t: float) -> str:
+    bound = f"the calibrated rule needs {name} {'>=' if TRUST_STATISTICS[name] > 0 else '<='} " \
+            f"{t:g}, here {v:.3g}"
+    if name == "inlier_excess":
+        return (f"registration not trusted: {e.num_inliers} inliers among {e.num_matches} "
+                f"matches against {e.null_inliers} by chance (the matches randomly re-paired); "
+                f"{bound}: the clouds may not overlap")
+    if name in ("mode_lead", "mode_ratio"):
+        return (f"registration not trusted: a second, distinct RANSAC answer has "
+                f"{e.second_inliers} inliers against the best's {e.num_inliers} ({bound}): "
+                "repeated structure (columns, racks, bays, facades) makes the answer ambiguous")
+    if name == "inlier_spread":
+        return (f"registration not trusted: the inliers lie along one line ({bound} m): one row "
+                "of a repeated structure, not the whole scene")
+    if name in ("icp_shift_m", "icp_shift_deg", "fitness_gain"):
+        return (f"registration not trusted: ICP on the dense clouds moved the estimate by "
+                f"{e.icp_shift_m:.2f} m, {e.icp_shift_deg:.1f} deg, dense fitness "
+                f"{e.fitness_ransac:.3f} -> {e.fitness_icp:.3f} ({bound}): RANSAC's answer is "
+                "off" + ("; --icp judges ICP's answer instead" if e.answer == "ransac" else ""))
+    return (f"registration not trusted: only {e.fitness_icp:.1%} of the source points lie within "
+            f"1 m of the target once aligned ({bound}): the clouds barely overlap")

@@ -69,17 +69,29 @@ def _open3d_pair(src: np.ndarray, tgt: np.ndarray, normal_radius: float):
 
 
 def icp_refine(src: np.ndarray, tgt: np.ndarray, T_init: np.ndarray,
-               max_distance: float = ICP_MAX_DISTANCE, normal_radius: float = ICP_NORMAL_RADIUS
-               ) -> IcpResult:
+               max_distance: float = ICP_MAX_DISTANCE, normal_radius: float = ICP_NORMAL_RADIUS,
+               max_iterations: int = ICP_MAX_ITERATIONS) -> IcpResult:
     """Open3D point-to-plane ICP (float64) of ``src (N1, 3)`` onto ``tgt (N2, 3)`` (metres, one
     frame each, best near their origins) from ``T_init (4, 4)``, correspondences within
-    ``max_distance`` metres; target normals from neighbours within ``normal_radius`` metres."""
+    ``max_distance`` metres, at most ``max_iterations``; target normals from neighbours within
+    ``normal_radius`` metres."""
+    return icp_check(src, tgt, T_init, max_distance, normal_radius, max_iterations)[1]
+
+
+def icp_check(src: np.ndarray, tgt: np.ndarray, T_init: np.ndarray,
+              max_distance: float = ICP_MAX_DISTANCE, normal_radius: float = ICP_NORMAL_RADIUS,
+              max_iterations: int = ICP_MAX_ITERATIONS) -> tuple[IcpResult, IcpResult]:
+    """``T_init`` scored as :func:`icp_fitness` does and refined as :func:`icp_refine` does,
+    with the Open3D clouds and target normals built once: ``(before, after)``."""
     reg, s, t = _open3d_pair(src, tgt, normal_radius)
-    r = reg.registration_icp(s, t, max_distance, np.asarray(T_init, np.float64),
+    T_init = np.asarray(T_init, np.float64)
+    b = reg.evaluate_registration(s, t, max_distance, T_init)
+    r = reg.registration_icp(s, t, max_distance, T_init,
                              reg.TransformationEstimationPointToPlane(),
-                             reg.ICPConvergenceCriteria(max_iteration=ICP_MAX_ITERATIONS))
-    return IcpResult(np.asarray(r.transformation, np.float64), float(r.fitness),
-                     float(r.inlier_rmse))
+                             reg.ICPConvergenceCriteria(max_iteration=max_iterations))
+    return (IcpResult(T_init, float(b.fitness), float(b.inlier_rmse)),
+            IcpResult(np.asarray(r.transformation, np.float64), float(r.fitness),
+                      float(r.inlier_rmse)))
 
 
 def icp_fitness(src: np.ndarray, tgt: np.ndarray, T: np.ndarray,
