@@ -10,6 +10,21 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
+from featnet_jax.compilation_cache import enable_compilation_cache
+
+
+def _time_compiles() -> None:
+    """Benchmarks time compiling (the first call): the persistent compilation cache that
+    ``import featnet_jax`` turns on (featnet_jax/compilation_cache.py) is turned off again in
+    this process, unless ``$JAX_COMPILATION_CACHE_DIR`` asks for one (a cache shared on purpose:
+    ``_children.alternate(share_cache=True)``, the tests' cache). Commands run by a benchmark
+    (cli_startup.py) keep their own default."""
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        enable_compilation_cache("none")
+
+
+_time_compiles()
+
 
 def use_allocator(default: bool) -> bool:
     """Retain freed memory as the entry points do (featnet_jax/allocator.py) unless ``default``;

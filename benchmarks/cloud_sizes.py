@@ -1,5 +1,6 @@
 """Benchmark: a folder's worth of clouds of different sizes through ``detect_and_describe``,
-padded to ``bucket_size(N)`` (the default) against unpadded (one compile per size), same process.
+padded to ``cloud_bucket_size(N)`` (the default) against unpadded (one compile per size), same
+process.
 
     python benchmarks/cloud_sizes.py [--clouds 8] [--min 12000] [--max 16000] [--seed 0]
 
@@ -24,7 +25,7 @@ import numpy as np  # noqa: E402
 
 import _common  # noqa: E402
 from featnet_jax.config import FeatNetConfig  # noqa: E402
-from featnet_jax.inference import bucket_size, detect_and_describe  # noqa: E402
+from featnet_jax.inference import cloud_bucket_size, detect_and_describe  # noqa: E402
 from inference import get_variables, load_cloud  # noqa: E402
 
 
@@ -50,10 +51,11 @@ def main(argv=None) -> None:
         for c in clouds:
             _common.block(detect_and_describe(variables, c, config=config, pad=pad))
         totals[pad] = time.perf_counter() - t0
-    shapes = {True: len({bucket_size(int(n)) for n in sizes}), False: len(set(sizes.tolist()))}
+    shapes = {True: len({cloud_bucket_size(int(n)) for n in sizes}),
+              False: len(set(sizes.tolist()))}
     print(f"{args.clouds} clouds of {sizes.min()}-{sizes.max()} points ({wsrc}), "
           f"load {load:.2f}")
-    print(f"  padded to bucket_size   {totals[True]:7.1f} s  ({shapes[True]} compiled shapes)")
+    print(f"  padded (cloud_bucket_size) {totals[True]:4.1f} s  ({shapes[True]} compiled shapes)")
     print(f"  unpadded                {totals[False]:7.1f} s  ({shapes[False]} compiled shapes)")
     print(f"  padded / unpadded       {totals[True] / totals[False]:7.2f}")
     _common.print_json({"benchmark": "cloud_sizes", "clouds": args.clouds,

@@ -213,6 +213,8 @@ def main(argv=None) -> None:
     a.add_argument("--calibration", required=True, nargs="+")
     a.add_argument("--validation", required=True, nargs="+")
     a.add_argument("--markdown", default=None)
+    a.add_argument("--cache_dir", default=None, help="collect's --cache_dir (records made "
+                   "before keypoint_spread was recorded get it from there)")
     args = ap.parse_args(argv)
     if args.command == "collect":
         collect(args)

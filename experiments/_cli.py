@@ -2,17 +2,19 @@
 from __future__ import annotations
 
 import gc
-import hashlib
 import os
-import platform
 import sys
 import traceback
 import warnings
+from pathlib import Path
 from typing import Callable
 
 from absl import app, flags
 
 from featnet_jax import allocator, pretrained, xla_options
+# the cache folder is the library's (featnet_jax/compilation_cache.py): the Python API shares it
+from featnet_jax.compilation_cache import default_cache_dir as default_compilation_cache
+from featnet_jax.compilation_cache import enable_compilation_cache
 from featnet_jax.errors import UserError
 
 flags.DEFINE_string(
@@ -21,7 +23,8 @@ flags.DEFINE_string(
     "earlier one compiled (register on the Oxford example pair: 16.8 s -> 8.4 s wall here). "
     "Default: "
     "$JAX_COMPILATION_CACHE_DIR, else ~/.cache/featnet_jax/xla-<jax version>-<CPU hash> "
-    "($XDG_CACHE_HOME honoured); 'none' turns it off.")
+    "($XDG_CACHE_HOME honoured), the folder `import featnet_jax` uses too; 'none' (or "
+    "$FEATNET_JAX_COMPILATION_CACHE=none) turns it off.")
 flags.DEFINE_bool(
     "retain_freed_memory", True,
     "Keep freed memory in the process (glibc mallopt, featnet_jax/allocator.py): XLA's large "
@@ -34,51 +37,34 @@ flags.DEFINE_bool(
     "of XLA's default fusion emitters here. An XLA_FLAGS value of that flag takes precedence.")
 
 
-def _cpu_fingerprint() -> str:
-    """Short hash of this CPU's model and instruction-set flags: cached executables of XLA:CPU
-    are compiled for the host's ISA, so machines sharing a home folder get separate caches."""
-    text = platform.machine() + platform.processor()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            text += "".join(sorted({ln for ln in fh if ln.startswith(("model name", "flags"))}))
-    except OSError:
-        pass
-    return hashlib.sha1(text.encode()).hexdigest()[:10]
-
-
-def default_compilation_cache() -> str:
-    """``$JAX_COMPILATION_CACHE_DIR``, else a per-JAX-version, per-CPU folder under the user's
-    cache folder."""
-    env = os.environ.get("JAX_COMPILATION_CACHE_DIR")
-    if env:
-        return env
-    import jax
-
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "featnet_jax", f"xla-{jax.__version__}-{_cpu_fingerprint()}")
-
-
-def enable_compilation_cache(path: str | None) -> str | None:
-    """Point JAX's persistent compilation cache at ``path`` (None: the default; '' or 'none':
-    off). Returns the folder used, or None (off, or not writable: a warning, no error)."""
-    if path is None:
-        path = default_compilation_cache()
-    if not path or path.lower() == "none":
-        return None
-    try:
-        os.makedirs(path, exist_ok=True)
-    except OSError as e:
-        warnings.warn(f"compilation cache disabled: cannot create {path}: {e}")
-        return None
-    import jax
-
-    jax.config.update("jax_compilation_cache_dir", path)
-    return path
-
-
 USER_ERROR_STATUS = 2      # bad input: one line on stderr
 INTERRUPTED_STATUS = 130   # Ctrl-C: 128 + SIGINT, as shells report it
 HELP_FLAGS = (app.HelpFlag, app.HelpfullFlag, app.HelpXMLFlag)   # HelpshortFlag is a HelpFlag
+#: the project's packages: their warnings are printed as one line (:func:`format_warning`)
+PROJECT_PACKAGES = ("featnet_jax", "experiments")
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+_python_format_warning = warnings.formatwarning
+
+
+def is_project_warning(category: type[Warning], filename: str) -> bool:
+    """Whether a warning is the project's own: its class is defined in, or it was issued
+    from a file of, :data:`PROJECT_PACKAGES`."""
+    if category.__module__.split(".")[0] in PROJECT_PACKAGES:
+        return True
+    try:
+        return Path(filename).resolve().relative_to(PROJECT_ROOT).parts[0] in PROJECT_PACKAGES
+    except (ValueError, IndexError, OSError):
+        return False
+
+
+def format_warning(message, category: type[Warning], filename: str, lineno: int,
+                   line: str | None = None) -> str:
+    """``warnings.formatwarning`` of the entry points: the project's own warnings
+    (:func:`is_project_warning`) as one line, ``"warning: MESSAGE"``, without the source file
+    and line a user has no use for; others as Python formats them."""
+    if is_project_warning(category, filename):
+        return f"warning: {message}\n"
+    return _python_format_warning(message, category, filename, lineno, line)
 
 
 def parse_flags(argv: list[str]) -> list[str]:
@@ -101,7 +87,9 @@ def run_main(main: Callable[[list[str]], int | None], resume: str = "") -> None:
     flags exit 0 (:func:`parse_flags`). The persistent compilation cache of
     ``--compilation_cache`` is switched on first (and freed memory retained,
     ``--retain_freed_memory``, and XLA:CPU's loop emitters chosen, ``--xla_loop_emitters``,
-    before any JAX computation)."""
+    before any JAX computation). The project's warnings print as one line
+    (:func:`format_warning`)."""
+    warnings.formatwarning = format_warning
 
     def wrapped(argv: list[str]) -> int | None:
         # the imported modules' objects live until exit: frozen, the cyclic collector no longer
@@ -126,11 +114,20 @@ def run_main(main: Callable[[list[str]], int | None], resume: str = "") -> None:
             # train); what is committed (finished checkpoints, written files) stays
             os._exit(INTERRUPTED_STATUS)
 
-    # the flags defined here (--compilation_cache, define_model_flags) are listed by --help
-    main_module = sys.argv[0]
-    for flag in flags.FLAGS.get_key_flags_for_module(__name__):
-        flags.FLAGS.register_key_flag_for_module(main_module, flag)
+    adopt_project_flags(sys.argv[0])
     app.run(wrapped, flags_parser=parse_flags)
+
+
+def adopt_project_flags(main_module: str) -> None:
+    """Make every flag that a module of :data:`PROJECT_PACKAGES` defined (this module's
+    ``--compilation_cache`` and :func:`define_model_flags`, ``_preparation``'s
+    ``define_preparation_flags``) a key flag of ``main_module`` (``sys.argv[0]``): absl's
+    ``--help`` lists only the main module's key flags, and would leave those to ``--helpfull``
+    (tests/test_cli_help.py checks every entry point)."""
+    for module, module_flags in flags.FLAGS.flags_by_module_dict().items():
+        if module.split(".")[0] in PROJECT_PACKAGES:
+            for flag in module_flags:
+                flags.FLAGS.register_key_flag_for_module(main_module, flag)
 
 
 def define_model_flags() -> None:

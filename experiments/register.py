@@ -19,7 +19,7 @@ Examples:
   python -m experiments.register --src demo_pair/src.npy --tgt demo_pair/tgt.npy \\
       --output result.json --viz registration.png
 
-  # ICP refinement (kept only when it helps), features saved; other settings of preparation
+  # ICP's answer when it fits the dense clouds better, features saved; other preparation
   python -m experiments.register --src demo_pair/src.npy --tgt demo_pair/tgt.npy --icp \\
       --save_features features/ --voxel_size 0 --num_points 0
 
@@ -76,7 +76,9 @@ flags.DEFINE_string("gravity_tgt", None, "The target cloud's gravity vector gx,g
 flags.DEFINE_string("output", None, "Write the result as JSON to this file.")
 flags.DEFINE_string("save_features", None, "Write each cloud's keypoints and descriptors to this "
                     "folder as float32 .bin rows 'x y z f_1 .. f_d'.")
-flags.DEFINE_bool("icp", False, "Refine with Open3D point-to-plane ICP.")
+flags.DEFINE_bool("icp", False, "Answer with the point-to-plane ICP of the dense clouds from "
+                  "RANSAC's estimate when it fits them at least as well (the trust check runs "
+                  "that ICP either way; the trust rule judges the answer kept).")
 flags.DEFINE_float("icp_distance", ICP_MAX_DISTANCE, "ICP max correspondence distance, metres.")
 flags.DEFINE_string("viz", None, "Draw both clouds aligned (top and side view) with inlier and "
                     "outlier matches into this image (.png).")
@@ -141,6 +143,7 @@ def main(argv):
     res["timing_s"]["load_weights"] = t_load
     res["timing_s"].update(t_pair)
     res["src"], res["tgt"] = src_name, tgt_name
+    res["compilation"] = {k: c.to_dict() for k, c in result.compilation.items()}
     if T_gt is not None:
         res["ground_truth"] = T_gt.tolist()
         res["rte_m"] = rte(result.transform, T_gt)
@@ -193,6 +196,15 @@ def _save_pair(folder: Path, src, tgt, T_gt) -> None:
     print(f"demo pair written: {folder}/src.npy, tgt.npy, ground_truth.json")
 
 
+def _stage_time(result, stage: str) -> str:
+    """``"9.12 s, includes JIT compilation"``: a stage's seconds, with what XLA did in it when
+    it compiled or read compiled programs from the persistent cache
+    (featnet_jax/compilation_cache.py)."""
+    c = result.compilation.get(stage)
+    note = c.note() if c is not None else ""
+    return f"{result.timing_s[stage]:.2f} s" + (f", {note}" if note else "")
+
+
 def _print_summary(res, result, preparation) -> None:
     t = res["timing_s"]
     print(f"3DFeat-Net registration (weights: {res['weights']})")
@@ -201,8 +213,8 @@ def _print_summary(res, result, preparation) -> None:
         print(f"    {side} {res['src' if side == 'source' else 'tgt']}: "
               f"{describe_steps(cloud.steps)}{local_origin_note(cloud)}"
               f"{levelling_note(cloud)}")
-    print(f"  source: {res['keypoints_src']} keypoints ({t['features_src']:.2f} s, includes JIT "
-          f"compilation); target: {res['keypoints_tgt']} keypoints ({t['features_tgt']:.2f} s)")
+    print(f"  source: {res['keypoints_src']} keypoints ({_stage_time(result, 'features_src')}); "
+          f"target: {res['keypoints_tgt']} keypoints ({_stage_time(result, 'features_tgt')})")
     print(f"  putative matches (nearest descriptor): {res['putative_matches']}")
     print(f"  RANSAC: {res['num_inliers']} inliers ({res['inlier_ratio']:.1%}), "
           f"{res['ransac_iterations']} iterations"
@@ -211,11 +223,15 @@ def _print_summary(res, result, preparation) -> None:
     print(f"  chance consensus (the same RANSAC on the matches randomly re-paired, "
           f"{NULL_PERMUTATIONS} times): {res['null_inliers']} inliers ({t['null']:.2f} s); "
           f"inlier excess {res['inlier_excess']}")
+    if "trust" in res:
+        c = res["trust"]["checks"]
+        print(f"  checks ({t['distinct_mode'] + t['dense_check']:.2f} s): best distinct RANSAC "
+              f"answer {c['second_inliers']} inliers; inlier spread {c['inlier_spread']:.1f} m; "
+              f"ICP of the dense clouds from RANSAC's estimate moved it {c['icp_shift_m']:.2f} m, "
+              f"{c['icp_shift_deg']:.2f} deg, fitness {c['fitness_ransac']:.3f} -> "
+              f"{c['fitness_icp']:.3f}")
     if "icp" in res:
-        r, i = res["ransac"], res["icp"]
-        print(f"  ICP (point-to-plane, {t['icp']:.2f} s): fitness RANSAC {r['fitness']:.3f} "
-              f"(RMSE {r['inlier_rmse']:.3f} m) -> ICP {i['fitness']:.3f} (RMSE "
-              f"{i['inlier_rmse']:.3f} m); {i['reason']}")
+        print(f"  ICP (point-to-plane): {res['icp']['reason']}")
     print(f"  result: {'trusted' if res['success'] else 'NOT trusted: ' + res['failure_reason']}")
     print("  transform (source -> target frame):")
     print(_fmt_matrix(res["transform"]))

@@ -11,7 +11,13 @@ Weakly supervised 3D keypoint detector and descriptor for Lidar point-cloud regi
                          fj.read_point_cloud("b.bin").points, variables, config)
     result.transform    # (4, 4) float64: a.bin's points into b.bin's frame (VoxelGrid 0.2 m,
     result.success      # at most 16,384 points: fj.Preparation); False when not trusted
+
+Importing the package turns on JAX's persistent compilation cache in the folder the command
+lines use (``featnet_jax.compilation_cache``), unless ``jax_compilation_cache_dir`` is set
+already or ``FEATNET_JAX_COMPILATION_CACHE=none``: a later process loads what an earlier one
+compiled. ``fj.enable_compilation_cache(path)`` moves it (``"none"``: off).
 """
+from featnet_jax.compilation_cache import enable_compilation_cache, enable_default_cache
 from featnet_jax.config import FeatNetConfig, RansacConfig
 from featnet_jax.errors import (CheckpointError, DatasetError, PointCloudError,
                                 RegistrationError, UserError)
@@ -30,4 +36,7 @@ __all__ = [
     "read_point_cloud", "clean_points", "load_default", "load_named", "available_weights",
     "load_variables", "match_descriptors",
     "ransac", "register_features", "load_cloud", "register", "PairRegistration", "Preparation",
+    "enable_compilation_cache",
 ]
+
+enable_default_cache()

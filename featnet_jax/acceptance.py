@@ -117,6 +117,7 @@ TRUST_STATISTICS: dict[str, int] = {
     "mode_lead": +1,         # inliers of the answer minus those of the best distinct mode
     "mode_ratio": -1,        # best distinct mode's inliers / the answer's
     "inlier_spread": +1,     # minor-axis spread of the inliers in x-y, metres
+    "spread_share": +1,      # ... over that of all source keypoints (the scene's own width)
     "fitness": +1,           # share of source points within 1 m of the target after ICP
     "fitness_gain": -1,      # ICP's fitness minus RANSAC's: RANSAC's estimate was off
     "icp_shift_m": -1,       # how far the dense clouds' ICP moved RANSAC's estimate, metres
@@ -135,6 +136,7 @@ class TrustEvidence(NamedTuple):
       second_inliers: inliers of the best distinct RANSAC mode
         (:func:`featnet_jax.verification.distinct_mode`).
       inlier_spread: metres, :func:`featnet_jax.verification.inlier_spread` of RANSAC's inliers.
+      keypoint_spread: metres, the same of all valid source keypoints.
       fitness_ransac, fitness_icp: dense overlap under RANSAC's and ICP's transform.
       icp_shift_m, icp_shift_deg: how far ICP moved RANSAC's estimate.
     """
@@ -145,6 +147,7 @@ class TrustEvidence(NamedTuple):
     null_inliers: int
     second_inliers: int
     inlier_spread: float
+    keypoint_spread: float
     fitness_ransac: float
     fitness_icp: float
     icp_shift_m: float
@@ -158,6 +161,8 @@ class TrustEvidence(NamedTuple):
             return float(self.num_inliers - self.second_inliers)
         if name == "mode_ratio":
             return self.second_inliers / max(self.num_inliers, 1)
+        if name == "spread_share":
+            return self.inlier_spread / max(self.keypoint_spread, 1e-6)
         if name == "fitness":
             return self.fitness_icp
         if name == "fitness_gain":
@@ -180,7 +185,8 @@ def trust_evidence(num_inliers: int, num_matches: int, null_inliers: int, verifi
     v = verification
     n = v.icp_inliers if answer == "icp" else num_inliers
     return TrustEvidence(answer, int(n), int(num_matches), int(null_inliers),
-                         int(v.second_inliers), float(v.inlier_spread), float(v.fitness_ransac),
+                         int(v.second_inliers), float(v.inlier_spread),
+                         float(v.keypoint_spread), float(v.fitness_ransac),
                          float(v.fitness_icp), float(v.icp_shift_m), float(v.icp_shift_deg))
 
 
@@ -191,7 +197,8 @@ def evidence_of_record(record: dict, mode: str = "ransac") -> TrustEvidence:
     answer = icp_answer(r["fitness_ransac"], r["fitness_icp"]) if mode == "icp" else "ransac"
     n = r["icp_inliers"] if answer == "icp" else r["num_inliers"]
     return TrustEvidence(answer, n, r["num_matches"], r["null_inliers"], r["second_inliers"],
-                         r["inlier_spread"], r["fitness_ransac"], r["fitness_icp"],
+                         r["inlier_spread"], r["keypoint_spread"], r["fitness_ransac"],
+                         r["fitness_icp"],
                          r["icp_shift_m"], r["icp_shift_deg"])
 
 
@@ -223,7 +230,7 @@ def _why(e: TrustEvidence, name: str, v: float, t: float) -> str:
         return (f"registration not trusted: a second, distinct RANSAC answer has "
                 f"{e.second_inliers} inliers against the best's {e.num_inliers} ({bound}): "
                 "repeated structure (columns, racks, bays, facades) makes the answer ambiguous")
-    if name == "inlier_spread":
+    if name in ("inlier_spread", "spread_share"):
         return (f"registration not trusted: the inliers lie along one line ({bound} m): one row "
                 "of a repeated structure, not the whole scene")
     if name in ("icp_shift_m", "icp_shift_deg", "fitness_gain"):

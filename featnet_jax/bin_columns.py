@@ -19,10 +19,19 @@ incoherent when, for one of those periods, the rows of some phase ``k`` differ f
 column by a two-sample Kolmogorov-Smirnov distance above both :data:`COHERENCE_DISTANCE` and the
 distance two samples of one distribution exceed with probability 0.001.
 
+Without a count from the user, a plausible reading is taken (6 with unit normals outright; else
+the only plausible one). When none is plausible but every fitting count except one is
+misaligned, the remaining one is taken with a note (:attr:`ColumnChoice.note`, one line): a
+misaligned reading is a misread for certain, whatever the other's signature says. The
+original's prepared KITTI clouds are read so: their normals are zero or not unit in ~20 % of the
+rows (so 6 columns lack the unit-normal signature), while 3 columns would make rows that cycle
+with period 2. Several candidates left (e.g. both 3 and 4 plausible) remain an error.
+
 A count the user gives is taken unless its reading is implausible and another count is clearly
-right: 6 with unit normals, the only plausible 4, or the only plausible 3 while the given
-reading is misaligned (3 columns have no signature of their own). Reading the 6-column Oxford
-example with ``cols=4`` thus fails, naming 6; ``x y z r g b`` with ``cols=6`` is read as given.
+right: 6 with unit normals, the only plausible 4, the only plausible 3 while the given reading
+is misaligned (3 columns have no signature of their own), or the only reading not misaligned
+while the given one is. Reading the 6-column Oxford example with ``cols=4`` thus fails, naming
+6; ``x y z r g b`` with ``cols=6`` is read as given.
 """
 from __future__ import annotations
 
@@ -52,12 +61,36 @@ class Reading(NamedTuple):
       plausible: whether the reading looks like point data of that layout.
       misaligned: whether its rows repeat with the period of a misreading (not row-coherent).
       why: for an implausible reading, what is wrong with it (one phrase); else "".
+      period: the row period with which a misaligned reading cycles; 0 when it does not cycle
+        (a 6-column reading whose rows hold two points of a 3-column file) or is not misaligned.
     """
 
     cols: int
     plausible: bool
     misaligned: bool
     why: str
+    period: int = 0
+
+    def misread(self) -> str:
+        """What a misaligned reading would do, for a note: ``"3 columns would make rows that
+        cycle with period 2"`` (or that each row holds two points)."""
+        if self.period:
+            return f"{self.cols} columns would make rows that cycle with period {self.period}"
+        return f"{self.cols} columns would put two points of a 3-column file in each row"
+
+
+class ColumnChoice(NamedTuple):
+    """The column count :func:`infer_columns` settled on.
+
+    Attributes:
+      cols: the column count to read the file with.
+      note: one line for the user when the data settled it only by ruling the other fitting
+        counts out as misreads (``"FILE: read as 6 float32 columns (x y z + 3 more); ..."``);
+        "" otherwise.
+    """
+
+    cols: int
+    note: str = ""
 
 
 def fitting_columns(nbytes: int) -> list[int]:
@@ -111,7 +144,7 @@ def _judge_6(finite: np.ndarray, period: int) -> Reading:
         return Reading(6, True, False, "")
     why = f"columns 4-6 are unit normals in only {unit:.0%} of the rows"
     if period:
-        return Reading(6, False, True, f"{why}, and its rows cycle with period {period}")
+        return Reading(6, False, True, f"{why}, and its rows cycle with period {period}", period)
     if len(finite) >= 2 and not any(_differ(finite[:, j], finite[:, j + 3]) for j in range(3)):
         return Reading(6, False, True, f"{why}, and columns 4-6 are distributed as columns 1-3: "
                                        "each row holds two points of a 3-column file")
@@ -136,10 +169,17 @@ def judge(flat: np.ndarray, cols: int) -> Reading:
                             f"within {ranges}")
     if period:
         problems.append(f"its rows cycle with period {period}, as a misread file's do")
-    return Reading(cols, not problems, bool(period), "; ".join(problems))
+    return Reading(cols, not problems, bool(period), "; ".join(problems), period)
 
 
-def infer_columns(flat: np.ndarray, path: str, cols: int | None = None) -> int:
+def _choice_note(path: str, cols: int, misreads: list[Reading]) -> str:
+    """The one-line note of a count taken because every other fitting count is a misread."""
+    what = "x y z" if cols == 3 else f"x y z + {cols - 3} more"
+    return (f"{path}: read as {cols} float32 columns ({what}); "
+            f"{'; '.join(r.misread() for r in misreads)} (pass --cols to choose another count)")
+
+
+def infer_columns(flat: np.ndarray, path: str, cols: int | None = None) -> ColumnChoice:
     """The column count of a ``.bin`` file's float32 values ``flat`` (the whole file).
 
     Args:
@@ -148,17 +188,20 @@ def infer_columns(flat: np.ndarray, path: str, cols: int | None = None) -> int:
       cols: the count the user gave (None: infer it).
 
     Returns:
-      ``cols`` when given and not clearly wrong, else the only plausible fitting count, or 6
-      when columns 4-6 of the 6-column reading are unit normals. A file without a finite value
-      cannot be judged: the first fitting count of :data:`PREFERENCE` (its points are all
-      invalid whatever the count; :func:`featnet_jax.io.clean_points` says so).
+      :class:`ColumnChoice`: ``cols`` when given and not clearly wrong, else the only plausible
+      fitting count, or 6 when columns 4-6 of the 6-column reading are unit normals, or (with a
+      ``note``) the only fitting count whose reading is not misaligned when none is plausible.
+      A file without a finite value cannot be judged: the first fitting count of
+      :data:`PREFERENCE` (its points are all invalid whatever the count;
+      :func:`featnet_jax.io.clean_points` says so).
 
     Raises:
       PointCloudError: ``cols`` does not fit the byte count, or its reading is implausible while
         another fitting count is clearly right (naming it): 6 with unit normals, the only
-        plausible 4, or the only plausible 3 when the reading of ``cols`` is misaligned;
-        without ``cols``: no count fits, or none or several plausibly do (naming the
-        candidates and the likely one; pass ``--cols``).
+        plausible 4, the only plausible 3 when the reading of ``cols`` is misaligned, or the
+        only reading not misaligned when that of ``cols`` is; without ``cols``: no count fits,
+        or none or several plausibly do and more than one reading is not misaligned or none is
+        (naming the candidates and the likely one; pass ``--cols``).
     """
     nbytes = flat.size * FLOAT32_BYTES
     fits = fitting_columns(nbytes)
@@ -174,29 +217,37 @@ def infer_columns(flat: np.ndarray, path: str, cols: int | None = None) -> int:
             f"{path}: byte count {nbytes} fits no column count in {list(BIN_COLUMNS)} "
             "(float32 x y z ...); the file is truncated or not float32 point data")
     if len(fits) == 1:
-        return fits[0]
+        return ColumnChoice(fits[0])
     if not np.isfinite(flat).any():
-        return next(c for c in PREFERENCE if c in fits)
+        return ColumnChoice(next(c for c in PREFERENCE if c in fits))
     if cols is not None:
         given = judge(flat, cols)
         if given.plausible:          # the usual case: the others need no judging
-            return cols
+            return ColumnChoice(cols)
         readings = {c: given if c == cols else judge(flat, c) for c in fits}
     else:
         readings = {c: judge(flat, c) for c in fits}
     plausible = [c for c in PREFERENCE if c in fits and readings[c].plausible]
     # unit normals do not appear by chance: a 6-column reading with them wins outright
     likely = 6 if 6 in plausible else plausible[0] if len(plausible) == 1 else None
+    aligned = [c for c in PREFERENCE if c in fits and not readings[c].misaligned]
+    # a misaligned reading is a misread: the only one left is right even without a signature
+    last_left = aligned[0] if likely is None and len(aligned) == 1 else None
     if cols is not None:
+        if likely is None and last_left is not None and readings[cols].misaligned:
+            likely = last_left
         # 3 columns have no signature of their own (see the module docstring)
         if likely is None or (likely == 3 and not readings[cols].misaligned):
-            return cols
+            return ColumnChoice(cols)
         raise PointCloudError(
             f"{path}: read with cols={cols}, the data do not look like {cols}-column point "
             f"data ({readings[cols].why}); its {nbytes} bytes look like {likely} columns "
             f"(pass --cols {likely} / cols={likely})")
     if likely is not None:
-        return likely
+        return ColumnChoice(likely)
+    if last_left is not None:
+        misreads = [readings[c] for c in fits if c != last_left]
+        return ColumnChoice(last_left, _choice_note(path, last_left, misreads))
     guess = plausible[0] if plausible else next(c for c in PREFERENCE if c in fits)
     verdicts = "; ".join(f"{r.cols}: {'plausible' if r.plausible else r.why}"
                          for r in readings.values())

@@ -11,7 +11,7 @@ static output shapes, so it can be called from other JAX code and under ``jax.vm
 live in their own modules: the pruned ball query in :mod:`featnet_jax.grouping`, the detector on
 every point (BatchNorm folded) and the orient-and-describe step in :mod:`featnet_jax.model`, NMS
 in :mod:`featnet_jax.suppression`; this module composes them and owns the padding rule
-(:func:`bucket_size`) and the keypoint selection.
+(:func:`bucket_size`; :func:`cloud_bucket_size` for clouds) and the keypoint selection.
 """
 from __future__ import annotations
 
@@ -29,8 +29,9 @@ from featnet_jax.grouping import ball_query, group_points
 from featnet_jax.model import FeatNet, detect_all_points
 from featnet_jax.suppression import nms
 
-__all__ = ["detect_and_describe", "detect", "bucket_size", "detector_samples", "Candidates",
-           "keypoint_candidates", "describe_candidates"]
+__all__ = ["detect_and_describe", "detect", "bucket_size", "cloud_bucket_size",
+           "CLOUD_STEPS_PER_OCTAVE", "detector_samples", "Candidates", "keypoint_candidates",
+           "describe_candidates"]
 
 
 def select_keypoints(scores, keep, beta, m):
@@ -65,6 +66,24 @@ def bucket_size(n: int, steps_per_octave: int = 8) -> int:
     n = int(n)
     step = 1 << max(0, n.bit_length() - 1 - (steps_per_octave.bit_length() - 1))
     return -(-n // step) * step
+
+
+#: compiled cloud sizes per doubling of the point count (:func:`cloud_bucket_size`). Prepared
+#: raw scans (VoxelGrid 0.2 m, at most 16,384 points) of the simulator's 8 sensors in 6 scenes,
+#: 352 clouds, 155 of them below the cap: 21 shapes at 8 steps (mean padding 4.3 % below the
+#: cap), 13 at 4 (8.8 %, at most 25 %), 9 at 2 (16.8 %). A shape costs ~9 s of compiling once
+#: (then the persistent cache, featnet_jax.compilation_cache); padding costs on every call, less
+#: than in proportion (9,000 points padded by 14 % ran 4 % longer, by 37 % 25 % longer, by 82 %
+#: 59 % longer: medians of 8 alternating calls, 2-core AMD EPYC under load, 2026-12-18, f8aaae0)
+CLOUD_STEPS_PER_OCTAVE = 4
+
+
+def cloud_bucket_size(n: int) -> int:
+    """The point count a concrete cloud of ``n`` points is padded to by
+    :func:`detect_and_describe` and :func:`keypoint_candidates`: :func:`bucket_size` with
+    :data:`CLOUD_STEPS_PER_OCTAVE` steps per doubling (at most 25 % padding rows; powers of two,
+    e.g. the 16,384 points of a prepared cloud, kept)."""
+    return bucket_size(n, CLOUD_STEPS_PER_OCTAVE)
 
 
 def _pad_copies(points, num_valid, radius):
@@ -200,14 +219,14 @@ def keypoint_candidates(variables: dict, points: ArrayLike, key: jax.Array | Non
     selected from one detector pass; ``benchmarks/keypoint_budget.py``).
 
     Args/raises as :func:`detect_and_describe` (a concrete cloud is padded to
-    :func:`bucket_size` points; padding candidates have ``attention == -inf``).
+    :func:`cloud_bucket_size` points; padding candidates have ``attention == -inf``).
 
     Returns:
       :class:`Candidates`. ``nms(c.centres, c.attention, r)``, the ``beta`` threshold and the
       strongest M, then :func:`describe_candidates` on those rows, give
       :func:`detect_and_describe`'s keypoints (``c.points[rows]``) and descriptors.
     """
-    points = _check_points(points, config, "keypoint_candidates")
+    points = _check_points(points, config)
     return _padded_call(_candidates_jit, variables, points, key, config, pad)
 
 
@@ -221,29 +240,34 @@ def describe_candidates(variables: dict, candidates: Candidates, rows: ArrayLike
 
 def _padded_call(fn, variables: dict, points, key, config: FeatNetConfig, pad: bool):
     """``fn(variables, points, key, config[, n])``: a concrete cloud of ``n`` points padded to
-    :func:`bucket_size` rows first when ``pad`` (``fn`` masks the rows from ``n`` on)."""
+    :func:`cloud_bucket_size` rows first when ``pad`` (``fn`` masks the rows from ``n`` on)."""
     n = points.shape[0]
-    if pad and not isinstance(points, jax.core.Tracer) and bucket_size(n) != n:
-        padded = jnp.pad(jnp.asarray(points, jnp.float32), ((0, bucket_size(n) - n), (0, 0)))
+    size = cloud_bucket_size(n)
+    if pad and not isinstance(points, jax.core.Tracer) and size != n:
+        padded = jnp.pad(jnp.asarray(points, jnp.float32), ((0, size - n), (0, 0)))
         return fn(variables, padded, key, config, jnp.int32(n))
     return fn(variables, points, key, config)
 
 
-def _check_points(points, config: FeatNetConfig, what: str):
+def _check_points(points, config: FeatNetConfig):
+    """``points`` (its x y z columns) when the network can take them, else a
+    :class:`PointCloudError` (its message names no function: entry points print it as is)."""
     shape = jnp.shape(points)
     if len(shape) != 2 or shape[1] < 3:
-        raise PointCloudError(f"{what}: points must be an (N, 3) array of x y z coordinates "
-                              f"(extra columns are ignored), got shape {tuple(shape)}")
+        raise PointCloudError(f"the points given to the network must be an (N, 3) array of "
+                              f"x y z coordinates (extra columns are ignored), got shape "
+                              f"{tuple(shape)}")
     if shape[0] < config.min_points:
         raise PointCloudError(
-            f"{what}: the point cloud has {shape[0]} points, fewer than the {config.min_points} "
-            f"the model needs (FeatNetConfig.min_points)")
+            f"the point cloud given to the network has {shape[0]} points, fewer than the "
+            f"{config.min_points} it needs (FeatNetConfig.min_points)")
     if not isinstance(points, jax.core.Tracer):
         finite = jnp.isfinite(jnp.asarray(points)[:, :3]).all(axis=1)
         bad = int(shape[0] - jnp.sum(finite))
         if bad:
             raise PointCloudError(
-                f"{what}: {bad} of {shape[0]} points are NaN or Inf; remove them first "
+                f"the point cloud given to the network: {bad} of {shape[0]} points are NaN "
+                f"or Inf; remove them first "
                 f"(featnet_jax.io.clean_points)")
     return points[:, :3] if shape[1] > 3 else points
 
@@ -267,11 +291,11 @@ def detect_and_describe(variables: dict, points: ArrayLike, key: jax.Array | Non
     The work is one jitted pure function (``config`` static); this wrapper only checks the input
     shape (and, for concrete arrays, finiteness), so it can be called inside ``jax.jit`` and
     under ``jax.vmap`` for a batch of equal-size clouds. A concrete cloud is padded to
-    :func:`bucket_size` points first (``pad``), so that clouds of different sizes reuse a few
-    compiled programs instead of compiling one each: the padding rows are translated copies of
-    real points far outside the cloud, excluded from every ball, NMS neighbourhood and keypoint,
-    so the result is the unpadded one (tested; with a ``key`` the random ball subsets are drawn
-    over the padded cloud). Traced inputs (under ``jit``/``vmap``) are not padded.
+    :func:`cloud_bucket_size` points first (``pad``), so that clouds of different sizes reuse a
+    few compiled programs (4 a doubling) instead of compiling one each: the padding rows are
+    translated copies of real points far outside the cloud, excluded from every ball, NMS
+    neighbourhood and keypoint, so the result is the unpadded one (tested; with a ``key`` the
+    random ball subsets are drawn over the padded cloud). Traced inputs (under ``jit``/``vmap``) are not padded.
 
     Args:
       variables: ``{'params', 'batch_stats'}`` of :class:`featnet_jax.model.FeatNet`.
@@ -279,7 +303,7 @@ def detect_and_describe(variables: dict, points: ArrayLike, key: jax.Array | Non
         ``config.min_points``.
       key: optional PRNG key for the random ball subsets; results are deterministic for a key.
       config: :class:`FeatNetConfig` (hashable; a static argument).
-      pad: pad concrete clouds to :func:`bucket_size` points (no effect on the result).
+      pad: pad concrete clouds to :func:`cloud_bucket_size` points (no effect on the result).
 
     Returns:
       :class:`Features` with ``M = config.max_keypoints`` rows: keypoints (M, 3) (input points),
@@ -290,7 +314,7 @@ def detect_and_describe(variables: dict, points: ArrayLike, key: jax.Array | Non
     Raises:
       PointCloudError: wrong shape, too few points, or non-finite coordinates.
     """
-    points = _check_points(points, config, "detect_and_describe")
+    points = _check_points(points, config)
     return _padded_call(_detect_and_describe, variables, points, key, config, pad)
 
 
@@ -302,7 +326,7 @@ def detect(variables: dict, points: ArrayLike, key: jax.Array | None = None,
     Args/raises as :func:`detect_and_describe`. Returns attention (N,) >= 0 and orientation
     (N,) radians.
     """
-    points = _check_points(points, config, "detect")
+    points = _check_points(points, config)
     return _detect_jit(variables, points, key, config)
 
 

@@ -20,7 +20,10 @@ Formats (by extension, case-insensitive):
 Coordinates are kept in float64 (float32 files convert exactly), so that georeferenced clouds
 (UTM: ~1e6 m) keep millimetres until a caller subtracts an origin; ``read_point_cloud`` returns
 the file's values unchanged (NaN/Inf included); call
-:func:`clean_points` to drop non-finite rows and enforce a minimum point count.
+:func:`clean_points` to drop non-finite rows and enforce a minimum point count (of distinct
+points). A file whose coordinates are float32 values so large that float32 steps exceed
+:data:`FLOAT32_STEP_WARNING` (e.g. ``.bin`` at UTM coordinates: 0.5 m at 5e6 m) gets a
+:class:`PointCloudWarning` saying how coarse its points already are.
 Every problem raises :class:`featnet_jax.errors.PointCloudError` naming the file and the problem.
 """
 from __future__ import annotations
@@ -44,10 +47,18 @@ LAS_EXTENSIONS = (".las", ".laz")
 SUPPORTED_EXTENSIONS = ((".bin", ".npy") + OPEN3D_EXTENSIONS + (".vtk",) + LAS_EXTENSIONS
                         + TEXT_EXTENSIONS)
 LAS_EXTRA = "pip install 'featnet-jax[las]'"   # the optional dependencies of .las / .laz
+#: Float32 coordinates whose steps (``np.spacing``) at the cloud's largest |coordinate| exceed
+#: this many metres get a warning: 1 cm, 5 % of the 0.2 m VoxelGrid (float32 coordinates
+#: beyond 131,072 m; UTM eastings and northings are 1e5-1e7 m).
+FLOAT32_STEP_WARNING = 0.01
+#: Points examined first when counting distinct points (enough distinct ones there: no sort of
+#: the whole cloud).
+DISTINCT_SAMPLE = 4096
 
 
 class PointCloudWarning(UserWarning):
-    """Emitted when points are dropped from a cloud (e.g. NaN/Inf rows)."""
+    """Emitted about a cloud's contents: points dropped (NaN/Inf rows), a ``.bin`` column count
+    settled by ruling misreads out, coordinates too large for float32's precision."""
 
 
 class PointCloud(NamedTuple):
@@ -89,8 +100,10 @@ def _read_bin(path: str, cols: int | None) -> PointCloud:
             f"{path}: byte count {nbytes} is not a multiple of 4 (float32 x y z ...); no column "
             f"count in {list(BIN_COLUMNS)} fits; the file is truncated or not float32 point data")
     flat = np.fromfile(path, dtype="<f4")
-    cols = infer_columns(flat, path, cols)
-    return _split(flat.reshape(-1, cols), path)
+    choice = infer_columns(flat, path, cols)
+    if choice.note:
+        warnings.warn(choice.note, PointCloudWarning, stacklevel=4)
+    return _split(flat.reshape(-1, choice.cols), path)
 
 
 def _read_npy(path: str) -> PointCloud:
@@ -194,6 +207,34 @@ def _read_text(path: str) -> PointCloud:
     return _split(arr, path)
 
 
+def float32_step(points: np.ndarray) -> tuple[float, float]:
+    """How coarsely float32 stored ``points (N, 3)``: ``(step, top)``, the float32 step
+    (``np.spacing``) at the largest finite |coordinate| ``top``, metres, when every finite
+    coordinate is a float32 value (as a float32 file's are); step 0.0 otherwise (float64
+    values) or without a finite point."""
+    p = np.asarray(points)
+    finite = p[np.isfinite(p).all(axis=1)]
+    top = float(np.abs(finite).max()) if finite.size else 0.0
+    if not finite.size or top > np.finfo(np.float32).max:
+        return 0.0, top
+    if p.dtype != np.float32 and not (finite.astype(np.float32) == finite).all():
+        return 0.0, top                    # float64 values: not float32's grid
+    return float(np.spacing(np.float32(top))), top
+
+
+def _warn_float32_precision(pc: PointCloud) -> None:
+    """A :class:`PointCloudWarning` when ``pc``'s coordinates are float32 values more than
+    :data:`FLOAT32_STEP_WARNING` metres apart at its largest |coordinate|."""
+    step, top = float32_step(pc.points)
+    if step > FLOAT32_STEP_WARNING:
+        warnings.warn(
+            f"{pc.path}: its coordinates are float32 values as large as {top:.3g} m, where "
+            f"float32 steps are {step:.3g} m: its points were rounded to {step:.3g} m when "
+            f"stored, and registration errors of up to about {step:.3g} m follow; store such "
+            "clouds in float64 (.npy, .ply, .las) or relative to a local origin",
+            PointCloudWarning, stacklevel=3)
+
+
 def read_point_cloud(path: str | os.PathLike, cols: int | None = None) -> PointCloud:
     """Read a point cloud file.
 
@@ -205,7 +246,10 @@ def read_point_cloud(path: str | os.PathLike, cols: int | None = None) -> PointC
 
     Returns:
       ``PointCloud(points (N, 3) float64, extra (N, C-3) float32 or None, path)``; values as
-      stored (use :func:`clean_points` to drop NaN/Inf rows).
+      stored (use :func:`clean_points` to drop NaN/Inf rows). A :class:`PointCloudWarning`
+      says when the coordinates are float32 values coarser than :data:`FLOAT32_STEP_WARNING`
+      (:func:`float32_step`) and when a ``.bin`` column count was settled only by ruling the
+      other counts out as misreads (:attr:`featnet_jax.bin_columns.ColumnChoice.note`).
 
     Raises:
       PointCloudError: missing file, a directory, unknown extension, empty file / zero points,
@@ -225,40 +269,61 @@ def read_point_cloud(path: str | os.PathLike, cols: int | None = None) -> PointC
     if os.path.getsize(path) == 0:
         raise PointCloudError(f"{path}: the file is empty (0 bytes, zero points)")
     try:
-        if ext == ".bin":
-            return _read_bin(path, cols)
-        if ext == ".npy":
-            return _read_npy(path)
-        if ext in OPEN3D_EXTENSIONS:
-            return _read_open3d(path)
-        if ext == ".vtk":
-            return _read_vtk(path)
-        if ext in LAS_EXTENSIONS:
-            return _read_las(path)
-        return _read_text(path)
+        pc = _read(path, ext, cols)
     except PermissionError as e:
         raise PointCloudError(f"{path}: cannot be read ({e.strerror})") from None
     except UnicodeDecodeError:
         raise PointCloudError(f"{path}: not a text file") from None
+    _warn_float32_precision(pc)
+    return pc
+
+
+def _read(path: str, ext: str, cols: int | None) -> PointCloud:
+    """The reader of the extension ``ext`` (lower case, supported) on ``path``."""
+    if ext == ".bin":
+        return _read_bin(path, cols)
+    if ext == ".npy":
+        return _read_npy(path)
+    if ext in OPEN3D_EXTENSIONS:
+        return _read_open3d(path)
+    if ext == ".vtk":
+        return _read_vtk(path)
+    if ext in LAS_EXTENSIONS:
+        return _read_las(path)
+    return _read_text(path)
+
+
+def distinct_points(points: np.ndarray, enough: int) -> int:
+    """The number of distinct rows of ``points (N, 3)``, or a number of them that is at least
+    ``enough`` when there are that many (counted on the first :data:`DISTINCT_SAMPLE` rows
+    then, without sorting the whole cloud)."""
+    p = np.asarray(points)
+    seen = len(np.unique(p[:DISTINCT_SAMPLE], axis=0))
+    if seen >= enough or len(p) <= DISTINCT_SAMPLE:
+        return seen
+    return len(np.unique(p, axis=0))
 
 
 def clean_points(points: np.ndarray, extra: np.ndarray | None, path: str | os.PathLike,
                  min_points: int = 1) -> tuple[np.ndarray, np.ndarray | None]:
-    """Drop rows with NaN/Inf coordinates and check that enough points remain.
+    """Drop rows with NaN/Inf coordinates and check that enough (distinct) points remain.
 
     Args:
       points: (N, 3) float, metres.
       extra: (N, C) further columns or None (rows kept/dropped with ``points``; non-finite
         values in ``extra`` alone do not drop a row).
       path: file name used in messages.
-      min_points: fewest valid points required (e.g. ``FeatNetConfig.min_points``).
+      min_points: fewest valid points required (e.g. ``FeatNetConfig.min_points``), and fewest
+        distinct ones (duplicates are kept, but a cloud of copies of a few points is refused).
 
     Returns:
       ``(points (N', 3), extra (N', C) or None)``; a :class:`PointCloudWarning` says how many
       rows were removed from which file when any were.
 
     Raises:
-      PointCloudError: fewer than ``min_points`` valid points remain.
+      PointCloudError: fewer than ``min_points`` valid points remain, or fewer than
+        ``min_points`` distinct ones (``"FILE: its 20,000 points are copies of 1 distinct
+        point; ..."``).
     """
     path = os.fspath(path)
     points = np.asarray(points)
@@ -276,6 +341,12 @@ def clean_points(points: np.ndarray, extra: np.ndarray | None, path: str | os.Pa
         raise PointCloudError(
             f"{path}: only {points.shape[0]} valid (finite) points; the model needs at least "
             f"{min_points}")
+    distinct = distinct_points(points, min_points) if min_points > 1 else min_points
+    if distinct < min_points:
+        raise PointCloudError(
+            f"{path}: its {points.shape[0]:,} points are copies of {distinct} distinct "
+            f"point{'' if distinct == 1 else 's'}; the model needs at least {min_points} "
+            "distinct points")
     return points, extra
 
 

@@ -10,10 +10,14 @@ The stages, each its own small function (paper Sec. 5.3; REFERENCE.md "Inference
 2. :func:`extract_features`: 3DFeat-Net keypoints and descriptors of one cloud
    (:func:`featnet_jax.inference.detect_and_describe`);
 3. :func:`estimate`: nearest-descriptor matching and RANSAC
-   (:func:`featnet_jax.registration.register_features`), then :func:`matched_keypoints` and
-   :func:`registration_failure` (the calibrated rule of :mod:`featnet_jax.acceptance`);
-4. :func:`featnet_jax.refinement.icp_refine` (optional): Open3D point-to-plane ICP from the
-   RANSAC estimate, kept only when it helps (:func:`featnet_jax.refinement.icp_decision`).
+   (:func:`featnet_jax.registration.register_features`), the chance consensus
+   (:func:`featnet_jax.registration.registration_null`) and :func:`registration_failure` (too
+   few keypoints, no model);
+4. :func:`featnet_jax.verification.verify`: the checks that see aliasing (the best distinct
+   RANSAC mode, the inliers' spread, a short ICP of the dense clouds from RANSAC's estimate);
+5. :func:`decide`: the answer (RANSAC's transform, or with ``icp`` the better-fitting of
+   RANSAC's and ICP's) and whether it is trusted, by the calibrated rule of
+   :mod:`featnet_jax.acceptance` (:func:`~featnet_jax.acceptance.trust_failure`).
 
 :func:`register` runs them in order and returns a :class:`PairRegistration` whose transform is
 in the caller's frames (float64); :func:`point_attention` gives the detector's attention of
@@ -30,14 +34,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from featnet_jax.acceptance import Evidence, rejection_reason
+from featnet_jax.acceptance import (TRUST_RULE, TRUST_STATISTICS, Evidence, TrustEvidence,
+                                    icp_answer, rejection_reason, trust_evidence, trust_failure)
+from featnet_jax.compilation_cache import Compilation, watch_compilation
 from featnet_jax.config import MIN_KEYPOINTS, FeatNetConfig, RansacConfig
 from featnet_jax.features import Features, to_numpy
 from featnet_jax.inference import detect, detect_and_describe
 from featnet_jax.preparation import Preparation, PreparedCloud, from_local, prepare, to_local
-from featnet_jax.refinement import (ICP_MAX_DISTANCE, IcpOutcome, icp_decision, icp_fitness,
-                                    icp_refine)
+from featnet_jax.refinement import ICP_MAX_DISTANCE, IcpOutcome, IcpResult, icp_refine
 from featnet_jax.registration import RegistrationResult, register_features, registration_null
+from featnet_jax.verification import FITNESS_DISTANCE, Verification, verify
 
 
 class Matches(NamedTuple):
@@ -73,13 +79,21 @@ class PairRegistration:
       matches: the putative matches and their inliers (:class:`Matches`, local frames).
       src, tgt: the clouds as registered (:class:`PreparedCloud`: local float32 points,
         origins, preparation steps).
-      timing_s: seconds per stage: ``prepare``, ``features_src`` (includes JIT compilation),
-        ``features_tgt``, ``ransac``, ``null`` (the chance consensus), and ``icp`` when run.
+      timing_s: seconds per stage: ``prepare``, ``features_src`` and ``features_tgt`` (JIT
+        compilation included when it happened: ``compilation``), ``ransac``, ``null`` (the
+        chance consensus), and ``icp`` when run.
       config, ransac_config, preparation, seed: the settings used (``preparation``: the
         source's, and the target's unless ``preparation_tgt``).
       transform_ransac: (4, 4) float64, RANSAC's transform (caller's frames).
-      icp: ICP's outcome (both transforms scored, which was kept and why), or None when ICP was
-        not run.
+      icp: with ``icp``, RANSAC's and the dense check's ICP transform scored alike, which was
+        kept and why (:func:`decide`), else None.
+      verification: the checks of :func:`featnet_jax.verification.verify` (None when
+        registration failed before them: too few keypoints, no RANSAC model).
+      trust: the :class:`featnet_jax.acceptance.TrustEvidence` of the answer, judged by
+        :func:`featnet_jax.acceptance.trust_failure` (None as ``verification``).
+      compilation: what XLA did during ``features_src`` and ``features_tgt``
+        (:class:`featnet_jax.compilation_cache.Compilation`: programs compiled or read from the
+        persistent cache, seconds; ``.status`` ``"compiled"`` / ``"cache"`` / ``"none"``).
     """
 
     transform: np.ndarray
@@ -102,6 +116,9 @@ class PairRegistration:
     transform_ransac: np.ndarray
     icp: IcpOutcome | None = None
     preparation_tgt: Preparation | None = None
+    compilation: dict[str, Compilation] = dataclasses.field(default_factory=dict)
+    verification: Verification | None = None
+    trust: TrustEvidence | None = None
 
     @property
     def points_src(self) -> np.ndarray:
@@ -176,6 +193,13 @@ class PairRegistration:
                                                   self.tgt.rotation).tolist(),
                           "fitness": o.icp.fitness, "inlier_rmse": o.icp.inlier_rmse,
                           "kept": o.kept, "reason": o.reason}
+        if self.trust is not None:
+            v = self.verification
+            out["trust"] = {"answer": self.trust.answer,
+                            "statistics": {n: self.trust.statistic(n) for n in TRUST_STATISTICS},
+                            "rule": dict(TRUST_RULE),
+                            "checks": {k: val for k, val in v.to_dict().items()
+                                       if k != "timing_s"}}
         out["timing_s"] = dict(self.timing_s)
         return out
 
@@ -215,12 +239,14 @@ def matched_keypoints(f_src: Features, f_tgt: Features, result: RegistrationResu
 
 def registration_failure(f_src: Features, f_tgt: Features, result: RegistrationResult,
                          null_inliers: int,
-                         max_iterations: int = RansacConfig.max_iterations) -> str | None:
-    """Why ``result`` is not a usable registration (too few keypoints, no RANSAC model, or
-    evidence below the calibrated rule of :func:`featnet_jax.acceptance.rejection_reason`;
-    ``null_inliers``: the pair's chance consensus,
-    :func:`featnet_jax.registration.registration_null`; ``max_iterations``: RANSAC's cap), as a
-    message for the user, or None."""
+                         max_iterations: int = RansacConfig.max_iterations,
+                         check: bool = True) -> str | None:
+    """Why ``result`` is not a usable registration (too few keypoints, no RANSAC model, or, with
+    ``check``, inliers below the count-only rule of
+    :func:`featnet_jax.acceptance.rejection_reason`; ``null_inliers``: the pair's chance
+    consensus, :func:`featnet_jax.registration.registration_null`; ``max_iterations``: RANSAC's
+    cap), as a message for the user, or None. :func:`register` passes ``check=False`` and
+    judges a usable result by the trust rule (:func:`featnet_jax.acceptance.trust_failure`)."""
     k_src, k_tgt = int(f_src.num_valid), int(f_tgt.num_valid)
     if min(k_src, k_tgt) < MIN_KEYPOINTS:
         return (f"too few keypoints (source {k_src}, target {k_tgt}; RANSAC needs at least "
@@ -228,8 +254,35 @@ def registration_failure(f_src: Features, f_tgt: Features, result: RegistrationR
     if not bool(result.success):
         return (f"RANSAC found no model ({int(result.num_inliers)} inliers among "
                 f"{int(result.num_matches)} matches): the clouds may not overlap")
+    if not check:
+        return None
     return rejection_reason(Evidence(int(result.num_inliers), int(result.num_matches),
                                      int(result.iterations), max_iterations, null_inliers))
+
+
+def decide(verification: Verification, num_inliers: int, num_matches: int, null_inliers: int,
+           T_ransac: np.ndarray, icp: bool) -> tuple[np.ndarray, IcpOutcome | None,
+                                                      TrustEvidence]:
+    """The answer and its evidence: RANSAC's transform, or with ``icp`` the one
+    :func:`featnet_jax.acceptance.icp_answer` picks between RANSAC's and the dense check's ICP
+    (both scored alike; however far ICP moved, the trust rule then judges the answer kept).
+    Returns ``(T (4, 4) local frames, IcpOutcome or None without icp, TrustEvidence)``."""
+    v = verification
+    answer = icp_answer(v.fitness_ransac, v.fitness_icp) if icp else "ransac"
+    trust = trust_evidence(num_inliers, num_matches, null_inliers, v, answer)
+    if not icp:
+        return T_ransac, None, trust
+    before = IcpResult(np.asarray(T_ransac, np.float64), v.fitness_ransac, v.rmse_ransac)
+    after = IcpResult(v.icp_transform, v.fitness_icp, v.rmse_icp)
+    moved = f"moved {v.icp_shift_m:.2f} m, {v.icp_shift_deg:.2f} deg"
+    if answer == "icp":
+        reason = (f"ICP fitness {v.fitness_icp:.3f} >= RANSAC's {v.fitness_ransac:.3f}, {moved} "
+                  f"({v.icp_inliers} keypoint matches agree with it): ICP's transform kept")
+    else:
+        reason = (f"ICP fitness {v.fitness_icp:.3f} below RANSAC's {v.fitness_ransac:.3f}: "
+                  "RANSAC's transform kept")
+    return (after.transform if answer == "icp" else before.transform,
+            IcpOutcome(before, after, answer == "icp", reason), trust)
 
 
 # ------------------------------------------------------------------------------ the pipeline
@@ -248,10 +301,10 @@ def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetCo
       ransac_config: RANSAC settings (paper: 1 m inlier threshold, at most 10,000 iterations).
       seed: seeds RANSAC (``jax.random.PRNGKey(seed)``) and the random subsets (one generator,
         source first).
-      icp: refine a successful RANSAC estimate by point-to-plane ICP
-        (:func:`~featnet_jax.refinement.icp_refine`, local frames, float64) with
-        correspondences within ``icp_distance`` metres; kept only when
-        :func:`~featnet_jax.refinement.icp_decision` says it helps.
+      icp: answer with the dense check's point-to-plane ICP from RANSAC's estimate when it
+        fits the dense clouds at least as well as RANSAC's (:func:`decide`; further refined
+        with correspondences within ``icp_distance`` metres when that is not the check's 1 m);
+        the trust rule judges whichever answer is kept.
       preparation: :class:`Preparation` (default: VoxelGrid 0.2 m, at most 16,384 points, a
         cloud tilted by 5 deg or more levelled: ``level="auto"``); each cloud is levelled on
         its own, and the transform composed back into the caller's frames,
@@ -268,9 +321,11 @@ def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetCo
     p_tgt = prepare(tgt, rng, preparation if preparation_tgt is None else preparation_tgt,
                     "target")
     t1 = time.perf_counter()
-    f_src = extract_features(variables, p_src.points, config)
+    with watch_compilation() as c_src:
+        f_src = extract_features(variables, p_src.points, config)
     t2 = time.perf_counter()
-    f_tgt = extract_features(variables, p_tgt.points, config)
+    with watch_compilation() as c_tgt:
+        f_tgt = extract_features(variables, p_tgt.points, config)
     t3 = time.perf_counter()
     timing["prepare"], timing["features_src"], timing["features_tgt"] = t1 - t0, t2 - t1, t3 - t2
     key = jax.random.PRNGKey(seed)
@@ -280,16 +335,21 @@ def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetCo
     null = int(registration_null(f_src, f_tgt, res, key, ransac_config))
     timing["null"] = time.perf_counter() - t_null
     T_ransac = np.asarray(res.transform, np.float64)
-    matches = matched_keypoints(f_src, f_tgt, res, T_ransac, ransac_config.threshold)
-    failure = registration_failure(f_src, f_tgt, res, null, ransac_config.max_iterations)
-    T_local, outcome = T_ransac, None
-    if icp and failure is None:
-        t4 = time.perf_counter()
-        outcome = icp_decision(icp_fitness(p_src.points, p_tgt.points, T_ransac, icp_distance),
-                               icp_refine(p_src.points, p_tgt.points, T_ransac, icp_distance))
-        if outcome.kept:
-            T_local = outcome.icp.transform
-        timing["icp"] = time.perf_counter() - t4
+    failure = registration_failure(f_src, f_tgt, res, null, ransac_config.max_iterations,
+                                   check=False)
+    T_local, outcome, verification, trust = T_ransac, None, None, None
+    if failure is None:
+        verification = verify(f_src, f_tgt, np.asarray(res.tgt_idx), T_ransac, p_src.points,
+                              p_tgt.points, key, ransac_config)
+        timing.update(verification.timing_s)
+        T_local, outcome, trust = decide(verification, int(res.num_inliers),
+                                         int(res.num_matches), null, T_ransac, icp)
+        if icp and outcome.kept and icp_distance != FITNESS_DISTANCE:
+            t4 = time.perf_counter()
+            T_local = icp_refine(p_src.points, p_tgt.points, T_local, icp_distance).transform
+            timing["icp"] = time.perf_counter() - t4
+        failure = trust_failure(trust)
+    matches = matched_keypoints(f_src, f_tgt, res, T_local, ransac_config.threshold)
     frames = (p_src.origin, p_tgt.origin, p_src.rotation, p_tgt.rotation)
     return PairRegistration(
         transform=from_local(T_local, *frames),
@@ -298,7 +358,9 @@ def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetCo
         features_src=f_src, features_tgt=f_tgt, matches=matches, src=p_src, tgt=p_tgt,
         timing_s=timing, config=config, ransac_config=ransac_config, preparation=preparation,
         seed=seed, transform_ransac=from_local(T_ransac, *frames), icp=outcome,
-        preparation_tgt=preparation_tgt)
+        preparation_tgt=preparation_tgt,
+        compilation={"features_src": c_src, "features_tgt": c_tgt},
+        verification=verification, trust=trust)
 
 
 def point_attention(variables: Any, points: np.ndarray, config: FeatNetConfig) -> np.ndarray:

@@ -17,6 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from featnet_jax.config import FeatNetConfig
 from featnet_jax.errors import PointCloudError, UserError
 from featnet_jax.io import clean_points, read_point_cloud
 from featnet_jax.levelling import (Levelling, check_gravity, ground_levelling,
@@ -169,8 +170,9 @@ def load_points(path: str | os.PathLike, cols: int | None = None, min_points: in
                 ) -> np.ndarray:
     """The points of a cloud file (any format of :func:`featnet_jax.io.read_point_cloud`) in
     float64, as stored: ``(N, 3)`` metres, NaN/Inf rows dropped with a warning
-    (:func:`featnet_jax.io.clean_points`), at least ``min_points`` of them (else a
-    :class:`featnet_jax.errors.PointCloudError`)."""
+    (:func:`featnet_jax.io.clean_points`), at least ``min_points`` of them and as many distinct
+    ones (else a :class:`featnet_jax.errors.PointCloudError` naming the file: ``"scan.bin: its
+    20,000 points are copies of 1 distinct point; ..."``)."""
     pc = read_point_cloud(path, cols=cols)
     points, _ = clean_points(pc.points, pc.extra, pc.path, min_points=min_points)
     return np.ascontiguousarray(points, np.float64)
@@ -219,8 +221,19 @@ def levelling_of(points: np.ndarray, preparation: Preparation = Preparation()) -
     return estimate
 
 
+def _check_left(name: str, happened: str, before: int, after: int, min_points: int,
+                remedy: str) -> None:
+    """A :class:`PointCloudError` when a step took a cloud of ``before`` points, enough for the
+    network, to ``after``, fewer than ``min_points``: ``"NAME: HAPPENED, fewer than the 64
+    points the network needs; REMEDY"``."""
+    if after < min_points <= before:
+        raise PointCloudError(f"{name}: {happened}, fewer than the {min_points} points the "
+                              f"network needs; {remedy}")
+
+
 def prepare(points: np.ndarray, rng: np.random.Generator,
-            preparation: Preparation = Preparation(), name: str = "cloud") -> PreparedCloud:
+            preparation: Preparation = Preparation(), name: str = "cloud",
+            min_points: int = FeatNetConfig.min_points) -> PreparedCloud:
     """A cloud as the network was trained on it (paper Sec. 5.1), in a local frame.
 
     Steps (each one off when its setting is 0): the origin of :func:`cloud_origin` is
@@ -236,11 +249,14 @@ def prepare(points: np.ndarray, rng: np.random.Generator,
       points: (N, 3) float32 or float64, metres, in the caller's frame.
       rng: generator of the random subset.
       preparation: the settings. name: the cloud's name in messages.
+      min_points: the fewest points the network takes (``FeatNetConfig.min_points``).
     Returns:
       :class:`PreparedCloud`; its ``points`` are ``rotation @ (points - origin)`` (cast), just
       ``points - origin`` when no step changes the cloud.
     Raises:
-      PointCloudError: no point is left after the range crop.
+      PointCloudError: no point is left after the range crop, or the range crop, the
+        VoxelGrid or the random subset leaves fewer than ``min_points`` of a cloud that had as
+        many (naming the cloud and the flag to change), before the network would refuse it.
     """
     p = np.asarray(points)
     steps = [("input", len(p))]
@@ -250,11 +266,19 @@ def prepare(points: np.ndarray, rng: np.random.Generator,
         if not len(p):
             raise PointCloudError(f"{name}: no point within --max_range="
                                   f"{preparation.max_range:g} m of the frame's origin")
+        _check_left(name, f"--max_range={preparation.max_range:g} m keeps {len(p)} of its "
+                    f"{steps[0][1]:,} points", steps[0][1], len(p), min_points,
+                    "pass a larger --max_range (0: no crop)")
     origin = cloud_origin(p)
     local = p - origin if origin.any() else p
     if preparation.voxel_size:
         grid = voxel_grid(local, preparation.voxel_size)
         if len(grid) < ALREADY_VOXELISED_SHARE * len(local):
+            _check_left(name, f"its {len(local):,} points lie in {len(grid)} voxel"
+                        f"{'' if len(grid) == 1 else 's'} of the {preparation.voxel_size:g} m "
+                        f"VoxelGrid (averaged: {len(grid)} point{'' if len(grid) == 1 else 's'})",
+                        len(local), len(grid), min_points,
+                        "pass a smaller --voxel_size (0 turns it off)")
             local = grid
             steps.append(("voxel_grid", len(local)))
         else:
@@ -263,6 +287,9 @@ def prepare(points: np.ndarray, rng: np.random.Generator,
     if levelling.levelled:
         local = np.asarray(local, np.float64) @ levelling.rotation.T
     if preparation.num_points and len(local) > preparation.num_points:
+        _check_left(name, f"--num_points={preparation.num_points} keeps that many of its "
+                    f"{len(local):,} points", len(local), preparation.num_points, min_points,
+                    "pass a larger --num_points (0: all points)")
         local = local[rng.permutation(len(local))[:preparation.num_points]]
         steps.append(("random_subset", len(local)))
     return PreparedCloud(np.ascontiguousarray(local, np.float32), origin, tuple(steps),

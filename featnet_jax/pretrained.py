@@ -8,15 +8,21 @@ A weights directory holds, for each name NAME (``default`` unless exported other
 
 The package ships its weights in ``featnet_jax/weights/``, by name: :func:`available_weights`
 lists the names present, :func:`load_named` loads one, :func:`load_default` the ``default`` one.
+``featnet_jax/weights/SHA256SUMS`` (``sha256sum``'s format) holds the SHA-256 digest of every
+shipped file: a named file that differs from its digest (e.g. written over by ``export_weights
+--overwrite``) still loads, with a :class:`ModifiedWeightsWarning` saying that it is not the
+shipped file (:func:`modified_files`).
 :func:`load_variables` also reads the Orbax checkpoints of a training run (a workdir, its
 ``checkpoints/`` or a phase/step folder) through ``featnet_jax.checkpointing.restore_variables``.
 Problems raise :class:`featnet_jax.errors.CheckpointError` naming the path and the problem.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +44,13 @@ CONFIG_SUFFIX = "_config.json"
 WEIGHTS_FILE = DEFAULT_NAME + WEIGHTS_SUFFIX
 CONFIG_FILE = DEFAULT_NAME + CONFIG_SUFFIX
 DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+#: The file in a weights folder with the SHA-256 digest of each file shipped there
+#: (``sha256sum``'s format: ``cd featnet_jax/weights && sha256sum -c SHA256SUMS`` checks them).
+DIGESTS_FILE = "SHA256SUMS"
+
+
+class ModifiedWeightsWarning(UserWarning):
+    """Named weights whose files differ from the digests shipped beside them."""
 
 
 def weights_files(name: str) -> tuple[str, str]:
@@ -233,19 +246,62 @@ def available_weights(directory: str | os.PathLike | None = None) -> tuple[str, 
     return tuple(sorted(names, key=lambda n: n != DEFAULT_NAME))   # stable: default first
 
 
-def load_named(name: str, check: bool = True, directory: str | os.PathLike | None = None
-               ) -> tuple[dict[str, Any], FeatNetConfig]:
-    """The weights called ``name`` (one of :func:`available_weights`) -> ``(variables, config)``.
+def display_path(path: Path) -> str:
+    """``featnet_jax/weights/NAME.msgpack`` for a file of the package's weights folder (as the
+    user knows it, wherever the package is installed), else the path itself."""
+    if path.parent.resolve() == Path(DEFAULT_WEIGHTS_DIR).resolve():
+        return f"featnet_jax/weights/{path.name}"
+    return str(path)
 
-    Args:
-      name: e.g. ``default`` (the shipped product default, :func:`load_default`).
-      check: verify that names and shapes fit ``FeatNet(config)``.
-      directory: where the named weights lie (default: the package's ``featnet_jax/weights/``).
 
-    Raises:
-      CheckpointError: an unknown name (the message lists the available ones), or missing,
-        corrupt or mismatched files.
-    """
+def read_digests(directory: str | os.PathLike | None = None) -> dict[str, str]:
+    """File name -> SHA-256 hex digest of the shipped files, from ``DIRECTORY/SHA256SUMS``
+    (default: the package's ``featnet_jax/weights/``); ``{}`` when the folder has none (weights
+    of one's own are not checked). Raises CheckpointError for a malformed line."""
+    path = Path(DEFAULT_WEIGHTS_DIR if directory is None else directory) / DIGESTS_FILE
+    if not path.is_file():
+        return {}
+    digests = {}
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        parts = line.split(maxsplit=1)
+        if not parts:
+            continue
+        if len(parts) != 2 or not re.fullmatch(r"[0-9a-f]{64}", parts[0]):
+            raise CheckpointError(f"{display_path(path)}: line {number} is not '<SHA-256 hex "
+                                  f"digest>  <file name>' ({line.strip()[:60]!r})")
+        digests[parts[1].strip().lstrip("*")] = parts[0]
+    return digests
+
+
+def file_digest(path: Path) -> str:
+    """SHA-256 hex digest of the file ``path``."""
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def modified_files(name: str, directory: str | os.PathLike | None = None) -> tuple[Path, ...]:
+    """The files of the weights ``name`` in ``directory`` (default: the package's
+    ``featnet_jax/weights/``) that exist but differ from their digest in its ``SHA256SUMS``:
+    ``()`` for shipped weights as shipped, and for weights without a digest (not shipped)."""
+    directory = Path(DEFAULT_WEIGHTS_DIR if directory is None else directory)
+    digests = read_digests(directory)
+    return tuple(directory / f for f in weights_files(name)
+                 if f in digests and (directory / f).is_file()
+                 and file_digest(directory / f) != digests[f])
+
+
+def _warn_modified(modified: tuple[Path, ...]) -> None:
+    """One line saying which named weights files are not the shipped ones."""
+    if modified:
+        digests = display_path(modified[0].parent / DIGESTS_FILE)
+        warnings.warn(f"{', '.join(display_path(p) for p in modified)}: not the shipped "
+                      f"file{'s' if len(modified) > 1 else ''} (SHA-256 differs from {digests}: "
+                      "modified, e.g. written over by export_weights); loaded anyway",
+                      ModifiedWeightsWarning, stacklevel=4)   # load_named's / load_model's caller
+
+
+def _read_named(name: str, check: bool, directory: str | os.PathLike | None
+                ) -> tuple[dict[str, Any], FeatNetConfig]:
+    """:func:`load_named` without comparing the files with their shipped digests."""
     directory = Path(DEFAULT_WEIGHTS_DIR if directory is None else directory)
     weights_path = directory / f"{name}{WEIGHTS_SUFFIX}"
     if NAME_PATTERN.fullmatch(name) and weights_path.is_file():
@@ -260,6 +316,36 @@ def load_named(name: str, check: bool = True, directory: str | os.PathLike | Non
     raise CheckpointError(f"{directory}: no weights named {name!r} (available: {available})")
 
 
+def _load_named(name: str, check: bool, directory: str | os.PathLike | None
+                ) -> tuple[dict[str, Any], FeatNetConfig, tuple[Path, ...]]:
+    """:func:`load_named` and the files of those weights that are not the shipped ones
+    (:func:`modified_files`, warned about)."""
+    variables, config = _read_named(name, check, directory)
+    modified = modified_files(name, directory)
+    _warn_modified(modified)
+    return variables, config, modified
+
+
+def load_named(name: str, check: bool = True, directory: str | os.PathLike | None = None
+               ) -> tuple[dict[str, Any], FeatNetConfig]:
+    """The weights called ``name`` (one of :func:`available_weights`) -> ``(variables, config)``.
+
+    Files that differ from the digests shipped beside them (``SHA256SUMS``, see
+    :func:`modified_files`) load with a :class:`ModifiedWeightsWarning` naming them.
+
+    Args:
+      name: e.g. ``default`` (the shipped product default, :func:`load_default`).
+      check: verify that names and shapes fit ``FeatNet(config)``.
+      directory: where the named weights lie (default: the package's ``featnet_jax/weights/``).
+
+    Raises:
+      CheckpointError: an unknown name (the message lists the available ones), or missing,
+        corrupt or mismatched files.
+    """
+    variables, config, _ = _load_named(name, check, directory)
+    return variables, config
+
+
 def load_default(check: bool = True) -> tuple[dict[str, Any], FeatNetConfig]:
     """The pretrained weights shipped in ``featnet_jax/weights/`` -> ``(variables, config)``:
     ``load_named("default")``."""
@@ -270,6 +356,8 @@ def load_default(check: bool = True) -> tuple[dict[str, Any], FeatNetConfig]:
 SHIPPED_DESCRIPTION = "shipped {name} (featnet_jax/weights)"
 #: How :func:`load_model` describes the shipped default weights.
 DEFAULT_WEIGHTS_NAME = SHIPPED_DESCRIPTION.format(name=DEFAULT_NAME)
+#: How :func:`load_model` describes named weights whose files are not the shipped ones.
+MODIFIED_DESCRIPTION = "{name} (featnet_jax/weights), modified: not the shipped files"
 
 
 def load_model(checkpoint: str | os.PathLike | None = None, weights: str | None = None
@@ -280,16 +368,19 @@ def load_model(checkpoint: str | os.PathLike | None = None, weights: str | None 
     checkpoints, see :func:`load_variables`). At most one of the two may be given.
 
     Returns ``(variables, config, description)``, the description naming the weights for
-    reports. Raises :class:`CheckpointError` when both are given, when ``checkpoint`` does not
-    exist or is unusable, or when ``weights`` names no shipped weights.
+    reports (:data:`MODIFIED_DESCRIPTION`, with a :class:`ModifiedWeightsWarning`, for named
+    weights whose files differ from their shipped digests). Raises :class:`CheckpointError`
+    when both are given, when ``checkpoint`` does not exist or is unusable, or when ``weights``
+    names no shipped weights.
     """
     if checkpoint is not None and weights is not None:
         raise CheckpointError(f"both a checkpoint ({os.fspath(checkpoint)}) and shipped weights "
                               f"by name ({weights!r}) given (--checkpoint, --weights): pass one")
     if checkpoint is None:
         name = DEFAULT_NAME if weights is None else weights
-        variables, config = load_named(name)
-        return variables, config, SHIPPED_DESCRIPTION.format(name=name)
+        variables, config, modified = _load_named(name, True, None)
+        text = MODIFIED_DESCRIPTION if modified else SHIPPED_DESCRIPTION
+        return variables, config, text.format(name=name)
     if not os.path.exists(checkpoint):
         raise CheckpointError(f"{checkpoint}: no such checkpoint file or folder (pass a .msgpack "
                               "file, a weights folder or a training workdir)")
@@ -299,4 +390,5 @@ def load_model(checkpoint: str | os.PathLike | None = None, weights: str | None 
 
 __all__ = ["save_variables", "load_variables", "load_default", "load_named", "load_model",
            "available_weights", "weights_files", "read_metadata", "check_variables",
+           "modified_files", "read_digests", "ModifiedWeightsWarning",
            "DEFAULT_NAME", "WEIGHTS_FILE", "CONFIG_FILE", "DEFAULT_WEIGHTS_DIR"]

@@ -1,10 +1,11 @@
-"""ICP refinement of a RANSAC estimate (Open3D point-to-plane, float64), kept only when it
-helps: the optional last stage of :func:`featnet_jax.pipeline.register` (``register --icp``).
+"""ICP refinement of a RANSAC estimate (Open3D point-to-plane, float64): the dense check of
+:mod:`featnet_jax.verification` and the answer of ``register --icp``.
 
 :func:`icp_refine` refines a transform, :func:`icp_fitness` scores one the same way, and
-:func:`icp_decision` keeps ICP's result only when its fitness is not below RANSAC's and it moved
-RANSAC's estimate by at most :data:`ICP_MAX_TRANSLATION_CHANGE` m and
-:data:`ICP_MAX_ROTATION_CHANGE_DEG` deg.
+:func:`icp_check` does both with the clouds built once. Which of RANSAC's and ICP's transforms
+``register --icp`` answers with, and whether it is trusted, is decided by
+:func:`featnet_jax.pipeline.decide` with the evidence of :mod:`featnet_jax.acceptance` (no
+fixed limit on how far ICP may move).
 """
 from __future__ import annotations
 
@@ -20,11 +21,6 @@ ICP_MAX_DISTANCE = 1.0
 ICP_MAX_ITERATIONS = 50
 ICP_NORMAL_RADIUS = 1.0
 ICP_NORMAL_MAX_NN = 50
-#: ICP's refinement is kept only if it moves RANSAC's estimate by at most this much (metres,
-#: degrees): an estimate the calibrated rule accepts is within the paper's success bounds
-#: (2 m, 5 deg) of the truth, so a refinement moving further has wandered off.
-ICP_MAX_TRANSLATION_CHANGE = 2.0
-ICP_MAX_ROTATION_CHANGE_DEG = 5.0
 
 
 class IcpResult(NamedTuple):
@@ -42,13 +38,13 @@ class IcpResult(NamedTuple):
 
 
 class IcpOutcome(NamedTuple):
-    """ICP's refinement against RANSAC's estimate, both scored alike (:func:`icp_decision`).
+    """ICP's refinement against RANSAC's estimate, both scored alike.
 
     Attributes:
       ransac: RANSAC's transform with its fitness and inlier RMSE (local frame).
       icp: ICP's transform with its fitness and inlier RMSE (local frame).
-      kept: ICP's transform replaces RANSAC's.
-      reason: why it was kept or not.
+      kept: ICP's transform is the answer.
+      reason: why it was kept or not (:func:`featnet_jax.pipeline.decide`).
     """
 
     ransac: IcpResult
@@ -101,21 +97,3 @@ def icp_fitness(src: np.ndarray, tgt: np.ndarray, T: np.ndarray,
     reg, s, t = _open3d_pair(src, tgt, ICP_NORMAL_RADIUS)
     r = reg.evaluate_registration(s, t, max_distance, np.asarray(T, np.float64))
     return IcpResult(np.asarray(T, np.float64), float(r.fitness), float(r.inlier_rmse))
-
-
-def icp_decision(ransac: IcpResult, icp: IcpResult) -> IcpOutcome:
-    """Keep ICP's refinement only when it helps: its fitness is not below RANSAC's (both from
-    :func:`icp_fitness` / :func:`icp_refine`, same distance) and it moves RANSAC's estimate by
-    at most :data:`ICP_MAX_TRANSLATION_CHANGE` m and :data:`ICP_MAX_ROTATION_CHANGE_DEG` deg
-    (transforms between local frames)."""
-    dt, dr = rte(icp.transform, ransac.transform), rre_deg(icp.transform, ransac.transform)
-    if icp.fitness < ransac.fitness:
-        return IcpOutcome(ransac, icp, False, f"ICP fitness {icp.fitness:.3f} below RANSAC's "
-                          f"{ransac.fitness:.3f}: RANSAC's transform kept")
-    if dt > ICP_MAX_TRANSLATION_CHANGE or dr > ICP_MAX_ROTATION_CHANGE_DEG:
-        return IcpOutcome(ransac, icp, False, f"ICP moved RANSAC's estimate by {dt:.2f} m, "
-                          f"{dr:.2f} deg (limits {ICP_MAX_TRANSLATION_CHANGE:g} m, "
-                          f"{ICP_MAX_ROTATION_CHANGE_DEG:g} deg): RANSAC's transform kept")
-    return IcpOutcome(ransac, icp, True, f"ICP fitness {icp.fitness:.3f} >= RANSAC's "
-                      f"{ransac.fitness:.3f}, moved {dt:.2f} m, {dr:.2f} deg: ICP's transform "
-                      f"kept")

@@ -34,6 +34,7 @@ from featnet_jax.config import RansacConfig
 from featnet_jax.features import Features
 from featnet_jax.geometry import rre_deg, rte
 from featnet_jax.refinement import IcpResult, icp_check
+from featnet_jax.registration import ransac
 
 #: A putative match counts for the best distinct mode only if the best model's residual on it
 #: exceeds this (metres): twice the inlier threshold, so that the distinct mode is not the best
@@ -58,10 +59,12 @@ class Verification(NamedTuple):
       second_transform: (4, 4) float64, that mode's transform.
       inlier_spread: metres, the minor-axis standard deviation of the best model's inlier source
         keypoints in x-y (0 with fewer than 3 inliers).
+      keypoint_spread: metres, the same of all valid source keypoints (the scene's own width:
+        a corridor is narrow whatever the answer).
       fitness_ransac: share of source points within :data:`FITNESS_DISTANCE` of the target under
         RANSAC's transform.
       fitness_icp: the same under ICP's transform.
-      rmse_icp: metres, ICP's inlier RMSE.
+      rmse_ransac, rmse_icp: metres, the inlier RMSE of the two.
       icp_transform: (4, 4) float64, the dense check's ICP from RANSAC's estimate.
       icp_shift_m, icp_shift_deg: how far ICP moved RANSAC's estimate (metres, degrees).
       icp_inliers: putative matches within the RANSAC threshold under ICP's transform.
@@ -71,8 +74,10 @@ class Verification(NamedTuple):
     second_inliers: int
     second_transform: np.ndarray
     inlier_spread: float
+    keypoint_spread: float
     fitness_ransac: float
     fitness_icp: float
+    rmse_ransac: float
     rmse_icp: float
     icp_transform: np.ndarray
     icp_shift_m: float
@@ -123,8 +128,6 @@ def distinct_mode(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, T_best: n
     the valid matches whose residual under ``T_best (4, 4)`` exceeds :data:`DISTINCT_RESIDUAL`
     metres. Returns ``(inliers among them, transform (4, 4) float64)``; ``(0, identity)`` with
     fewer than 3 such matches."""
-    from featnet_jax.registration import ransac   # lazy: registration imports this layer's peers
-
     rest = valid & (residuals(src, dst, T_best) > DISTINCT_RESIDUAL)
     if int(rest.sum()) < 3:
         return 0, np.eye(4)
@@ -160,6 +163,7 @@ def verify(f_src: Features, f_tgt: Features, tgt_idx: np.ndarray, T_ransac: np.n
     inl = valid & (res < config.threshold)
     second, T2 = distinct_mode(src, dst, valid, T_ransac, key, config)
     spread = inlier_spread(src[inl])
+    scene_spread = inlier_spread(src[valid])
     t1 = time.perf_counter()
     if icp_init is None:
         before, after = icp_check(points_src, points_tgt, T_ransac, FITNESS_DISTANCE,
@@ -171,7 +175,9 @@ def verify(f_src: Features, f_tgt: Features, tgt_idx: np.ndarray, T_ransac: np.n
     t2 = time.perf_counter()
     return Verification(
         second_inliers=second, second_transform=T2, inlier_spread=spread,
-        fitness_ransac=before.fitness, fitness_icp=after.fitness, rmse_icp=after.inlier_rmse,
+        keypoint_spread=scene_spread,
+        fitness_ransac=before.fitness, fitness_icp=after.fitness,
+        rmse_ransac=before.inlier_rmse, rmse_icp=after.inlier_rmse,
         icp_transform=T_icp, icp_shift_m=rte(T_icp, T_ransac),
         icp_shift_deg=rre_deg(T_icp, T_ransac), icp_inliers=icp_inl,
         timing_s={"distinct_mode": t1 - t0, "dense_check": t2 - t1})

@@ -8,7 +8,8 @@ from scipy.spatial import cKDTree
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.errors import PointCloudError
 from featnet_jax.grouping import ball_query, group_points
-from featnet_jax.inference import (_detect_and_describe, bucket_size, describe_candidates, detect,
+from featnet_jax.inference import (CLOUD_STEPS_PER_OCTAVE, _detect_and_describe, bucket_size,
+                                   cloud_bucket_size, describe_candidates, detect,
                                    detect_and_describe, keypoint_candidates, select_keypoints)
 from featnet_jax.model import FeatNet
 from featnet_jax.suppression import nms
@@ -146,12 +147,26 @@ def test_bucket_size():
             {(1 << k) + j * (1 << (k - 3)) for j in range(9)}
 
 
+def test_cloud_buckets_are_few():
+    """Clouds are padded to 4 sizes a doubling (at most 25 % padding rows): a prepared cloud of
+    any size below the 16,384-point cap lands on one of 4 shapes per octave, 33 from 64 points
+    up (against 65 at bucket_size's 8), and the cap itself is kept."""
+    assert CLOUD_STEPS_PER_OCTAVE == 4
+    sizes = np.arange(64, 16385)
+    b = np.array([cloud_bucket_size(n) for n in sizes])
+    assert (b >= sizes).all() and (b <= np.ceil(sizes * 1.25)).all()
+    assert cloud_bucket_size(16384) == 16384 and cloud_bucket_size(16383) == 16384
+    assert len(set(b)) == 4 * 8 + 1 and len({bucket_size(n) for n in sizes}) == 8 * 8 + 1
+    assert len(set(b[sizes >= 8192])) == 5       # 8192, 10240, 12288, 14336, 16384
+    assert (b == np.array([bucket_size(n, 4) for n in sizes])).all()
+
+
 @pytest.mark.parametrize("n, extent", [(1900, 10.0), (700, 3.0)])
 def test_padding_to_a_bucket_leaves_the_result(variables, n, extent):
-    """Padded to bucket_size (the default) = unpadded: same keypoints, descriptors, scores; and
-    clouds of different sizes in one bucket share one compiled program."""
+    """Padded to cloud_bucket_size (the default) = unpadded: same keypoints, descriptors,
+    scores; and clouds of different sizes in one bucket share one compiled program."""
     p = _cloud(7, n, extent)
-    assert bucket_size(n) > n
+    assert cloud_bucket_size(n) > n
     a = detect_and_describe(variables, p, config=CFG, pad=False)
     b = detect_and_describe(variables, p, config=CFG)
     assert int(a.num_valid) == int(b.num_valid) > 0
@@ -162,7 +177,7 @@ def test_padding_to_a_bucket_leaves_the_result(variables, n, extent):
     np.testing.assert_allclose(b.descriptors, a.descriptors, atol=1e-5)
     compiled = _detect_and_describe._cache_size()
     for m in (n - 3, n + 1):
-        assert bucket_size(m) == bucket_size(n)
+        assert cloud_bucket_size(m) == cloud_bucket_size(n)
         detect_and_describe(variables, _cloud(m, m, extent), config=CFG)
     assert _detect_and_describe._cache_size() == compiled
 
@@ -173,7 +188,7 @@ def test_candidates_then_selection_equals_detect_and_describe(variables):
     padded cloud; and NMS at a larger radius keeps a subset (what the study's cache relies on)."""
     p = _cloud(8, 1900)
     c = keypoint_candidates(variables, p, config=CFG)
-    assert c.points.shape[0] == bucket_size(1900)
+    assert c.points.shape[0] == cloud_bucket_size(1900)
     assert np.isneginf(np.asarray(c.attention)[1900:]).all()
     keep = nms(c.centres, c.attention, CFG.nms_radius, CFG.nms_neighbors)
     rows, scores, mask = select_keypoints(c.attention, keep, CFG.beta, CFG.max_keypoints)

@@ -307,17 +307,80 @@ def test_bin_wrong_cols_fails_naming_likely(tmp_path, true_cols, wrong):
     assert read_point_cloud(p, cols=true_cols).points.shape == (1200, 3)
 
 
-def test_bin_undecidable_data_keep_given_cols(tmp_path):
-    """x y z r g b (not a layout of the original): no reading is plausible; a given count is
-    taken, none gives an error naming the candidates, the likely count and --cols."""
+def test_bin_undecidable_data_keep_given_cols(tmp_path, recwarn):
+    """x y z r g b (not a layout of the original): no reading is plausible, but 3 and 4
+    columns are misreads (their rows cycle): read as 6 with a note, or as given silently."""
     rng = np.random.default_rng(3)
     arr = np.c_[scan_like(rng, 1000), rng.integers(0, 256, (1000, 3))].astype(np.float32)
     p = tmp_path / "rgb.bin"
     arr.tofile(p)
     np.testing.assert_array_equal(read_point_cloud(p, cols=6).points, arr[:, :3])
-    with pytest.raises(PointCloudError, match=r"rgb\.bin: the byte count 24000 fits \[3, 4, 6\] "
-                       r"float32 columns .*likely 6: pass --cols 6"):
-        read_point_cloud(p)
+    assert not recwarn.list
+    with pytest.warns(PointCloudWarning, match=r"rgb\.bin: read as 6 float32 columns \(x y z \+ 3 "
+                      r"more\); 3 columns would make rows that cycle with period 2; 4 columns "
+                      r"would make rows that cycle with period 3 \(pass --cols"):
+        np.testing.assert_array_equal(read_point_cloud(p).points, arr[:, :3])
+
+
+def original_kitti(n: int, seed: int = 0) -> np.ndarray:
+    """``n`` rows ``x y z nx ny nz`` (float32) as the original's prepared KITTI clouds: a
+    VoxelGrid-averaged Velodyne scan (ground, two facades, clutter) whose normals are zero in
+    20 % of the rows (no estimate) and averaged, not unit, in another 20 %."""
+    rng = np.random.default_rng(seed)
+    kind = rng.choice(3, n, p=[0.6, 0.3, 0.1])           # ground, facade, clutter
+    r, a = 3 + 40 * rng.random(n) ** 1.5, rng.uniform(-np.pi, np.pi, n)
+    xyz = np.c_[r * np.cos(a), r * np.sin(a), -1.73 + 0.05 * rng.normal(size=n)]
+    normals = np.tile([0.0, 0.0, 1.0], (n, 1))
+    w, c = kind == 1, kind == 2
+    side = np.sign(rng.normal(size=w.sum()))
+    xyz[w] = np.c_[side * (8 + 0.05 * rng.normal(size=w.sum())),
+                   rng.uniform(-40, 40, w.sum()), rng.uniform(-1.7, 6, w.sum())]
+    normals[w] = np.c_[-side, np.zeros((w.sum(), 2))]
+    xyz[c] = rng.uniform([-30, -30, -1.7], [30, 30, 3], (c.sum(), 3))
+    normals[c] = rng.normal(size=(c.sum(), 3))
+    normals += 0.05 * rng.normal(size=(n, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    u = rng.random(n)
+    normals[u < 0.2] = 0.0
+    averaged = (u >= 0.2) & (u < 0.4)
+    normals[averaged] *= rng.uniform(0.2, 0.95, (averaged.sum(), 1))
+    return np.c_[xyz, normals].astype(np.float32)
+
+
+def test_original_kitti_six_columns_read_without_flags(tmp_path, recwarn):
+    """The original's kitti_00_004534.bin case (issue 27): 30,609 rows, 734,616 bytes, which 3
+    and 6 columns fit; 6 lacks the unit-normal signature (80 % unit or zero), 3 is a misread
+    (rows alternate x y z and normals): read as 6 with a one-line note."""
+    arr = original_kitti(30609)
+    p = tmp_path / "kitti_00_004534.bin"
+    arr.tofile(p)
+    assert p.stat().st_size == 734616
+    norm = np.linalg.norm(arr[:, 3:], axis=1)
+    assert 0.75 < ((np.abs(norm - 1) < 1e-2) | (norm == 0)).mean() < 0.85
+    with pytest.warns(PointCloudWarning) as notes:
+        pc = read_point_cloud(p)
+    np.testing.assert_array_equal(pc.points, arr[:, :3])
+    np.testing.assert_array_equal(pc.extra, arr[:, 3:])
+    [note] = [str(w.message) for w in notes]
+    assert note == (f"{p}: read as 6 float32 columns (x y z + 3 more); 3 columns would make rows "
+                    "that cycle with period 2 (pass --cols to choose another count)")
+    recwarn.clear()
+    assert read_point_cloud(p, cols=6).points.shape == (30609, 3)   # given: no note
+    assert not recwarn.list
+    with pytest.raises(PointCloudError, match=r"kitti_00_004534\.bin: read with cols=3, .*cycle "
+                       r"with period 2.*look like 6 columns \(pass --cols 6"):
+        read_point_cloud(p, cols=3)
+
+
+def test_bin_truly_ambiguous_still_errors(tmp_path):
+    """x y z + 9 columns (12 per row): every fitting count is a misread, none is left to take;
+    x y z in the unit cube: 3 and 4 columns are both plausible (test below)."""
+    rng = np.random.default_rng(5)
+    arr = np.c_[scan_like(rng, 1200), rng.uniform(0, 100, (1200, 9))].astype(np.float32)
+    arr.tofile(tmp_path / "twelve.bin")
+    with pytest.raises(PointCloudError, match=r"twelve\.bin: the byte count 57600 fits \[3, 4, 6\] "
+                       r"float32 columns and the data do not settle which \(3: its rows cycle"):
+        read_point_cloud(tmp_path / "twelve.bin")
 
 
 def test_bin_ambiguous_names_candidates(tmp_path):
@@ -329,6 +392,46 @@ def test_bin_ambiguous_names_candidates(tmp_path):
                        r".*3: plausible.*4: plausible.*likely 4: pass --cols 4"):
         read_point_cloud(p)
     assert read_point_cloud(p, cols=3).points.shape == (1200, 3)
+
+
+def test_duplicate_points_named(tmp_path):
+    """20,000 copies of one point (issue 27): the file is named and the duplicates said, before
+    the network (or VoxelGrid) sees the cloud."""
+    write_bin(tmp_path / "scan.bin", np.tile([[1.5, -2.0, 0.25]], (20000, 1)))
+    pc = read_point_cloud(tmp_path / "scan.bin")
+    with pytest.raises(PointCloudError, match=r"scan\.bin: its 20,000 points are copies of 1 "
+                       r"distinct point; the model needs at least 64 distinct points"):
+        clean_points(pc.points, pc.extra, pc.path, min_points=64)
+    few = np.random.default_rng(6).uniform(-5, 5, (63, 3))[np.arange(20000) % 63]
+    with pytest.raises(PointCloudError, match=r"a\.npy: its 20,000 points are copies of 63 "
+                       r"distinct points"):
+        clean_points(few, None, "a.npy", min_points=64)
+    many = np.random.default_rng(6).uniform(-5, 5, (64, 3))[np.arange(20000) % 64]
+    assert clean_points(many, None, "a.npy", min_points=64)[0].shape == (20000, 3)
+    assert clean_points(pc.points, None, "scan.bin")[0].shape == (20000, 3)   # min_points=1
+
+
+def test_float32_coordinates_too_coarse_warn(tmp_path, recwarn):
+    """A float32 file at UTM coordinates (5e6 m) holds its points on 0.5 m steps: one warning
+    naming the file, the step and what it costs; float64 files and local clouds: none."""
+    pts = utm_points(100)
+    write_bin(tmp_path / "utm.bin", pts)
+    with pytest.warns(PointCloudWarning) as caught:
+        read_point_cloud(tmp_path / "utm.bin")
+    [msg] = [str(w.message) for w in caught]
+    assert msg.startswith(f"{tmp_path / 'utm.bin'}: its coordinates are float32 values as large "
+                          "as 5e+06 m, where float32 steps are 0.5 m: its points were rounded "
+                          "to 0.5 m when stored, and registration errors of up to about 0.5 m "
+                          "follow")
+    np.save(tmp_path / "utm32.npy", pts.astype(np.float32))
+    with pytest.warns(PointCloudWarning, match=r"utm32\.npy: .*float32 steps are 0\.5 m"):
+        read_point_cloud(tmp_path / "utm32.npy")
+    recwarn.clear()
+    np.save(tmp_path / "utm64.npy", pts)                      # float64: millimetres kept
+    read_point_cloud(tmp_path / "utm64.npy")
+    write_bin(tmp_path / "local.bin", pts - UTM)             # a local frame: float32 is fine
+    read_point_cloud(tmp_path / "local.bin")
+    assert not [w for w in recwarn if issubclass(w.category, PointCloudWarning)]
 
 
 def test_bin_all_nan_reads_for_clean_points(tmp_path):

@@ -30,6 +30,7 @@ SUGGESTION = re.compile(r"(?<![\w-])--(?:set[ =](?P<set>[a-z_][\w.]*)=|config\.(
                         r"[a-z_][\w.]*)|(?P<flag>[a-z_]\w*))")
 #: library modules whose messages suggest flags -> the entry points those flags belong to
 SUGGESTION_TARGETS = {
+    "featnet_jax/acceptance.py": ("register",),                        # issue 26
     "featnet_jax/bin_columns.py": ("register", "extract", "visualize"),
     "experiments/_preparation.py": ("register", "extract", "visualize"),   # issue 19
     "featnet_jax/checkpointing.py": ("train",),

@@ -69,3 +69,32 @@ def test_voxel_grid_skipped_for_a_cloud_already_at_its_spacing():
     c = preparation.prepare(raw, rng, Preparation(num_points=0))
     assert c.steps[-1][0] == "voxel_grid"
     assert c.steps[-1][1] < preparation.ALREADY_VOXELISED_SHARE * len(raw)
+
+
+def test_too_few_points_left_named_with_the_flag(tmp_path):
+    """A step that leaves fewer points than the network takes says so, naming the cloud and the
+    flag, instead of the network refusing an anonymous cloud (issue 27)."""
+    rng = np.random.default_rng(7)
+    blob = np.array([1.1, 2.1, 3.1]) + rng.normal(0, 1e-3, (20000, 3))   # within one voxel
+    with pytest.raises(PointCloudError, match=r"scan\.bin: its 20,000 points lie in 1 voxel of "
+                       r"the 0\.2 m VoxelGrid \(averaged: 1 point\), fewer than the 64 points "
+                       r"the network needs; pass a smaller --voxel_size"):
+        preparation.prepare(blob, rng, Preparation(), "scan.bin")
+    assert len(preparation.prepare(blob, rng, Preparation(voxel_size=0)).points) == 16384
+    pts = rng.uniform(-20, 20, (3000, 3))
+    with pytest.raises(PointCloudError, match=r"source: --max_range=2 m keeps \d+ of its 3,000 "
+                       r"points, fewer than the 64 .*--max_range"):
+        preparation.prepare(pts, rng, Preparation(max_range=2.0), "source")
+    with pytest.raises(PointCloudError, match=r"source: --num_points=10 keeps that many of its "
+                       r"3,000 points, fewer than the 64 .*--num_points"):
+        preparation.prepare(pts, rng, Preparation(voxel_size=0, num_points=10), "source")
+    small = preparation.prepare(pts[:50], rng, Preparation(voxel_size=0))   # given small: as is
+    assert len(small.points) == 50
+
+
+def test_load_points_names_duplicates(tmp_path):
+    path = tmp_path / "scan.npy"
+    np.save(path, np.tile([[3.0, 4.0, 5.0]], (20000, 1)))
+    with pytest.raises(PointCloudError, match=rf"{path}: its 20,000 points are copies of 1 "
+                       r"distinct point"):
+        preparation.load_points(path, min_points=64)

@@ -223,21 +223,9 @@ def test_register_cli_lists_and_checks_weights_names():
 
 def test_export_weights_cli_name(tmp_path):
     """export_weights --name=weak writes weak.msgpack + weak_config.json that load by name."""
-    import optax
-    from flax.training import train_state
-
     from _cli import run_cli
-    from featnet_jax.checkpointing import PhaseCheckpointer, phase_dir
 
-    class State(train_state.TrainState):
-        batch_stats: dict
-
-    v = _model_variables(3)
-    state = State.create(apply_fn=None, params=v["params"], tx=optax.sgd(1.0),
-                         batch_stats=v["batch_stats"])
-    c = PhaseCheckpointer(phase_dir(tmp_path / "run", "full"), async_save=False)
-    c.save(5, state, jax.random.key(0), {"phase": "full", "model_config": TINY.to_dict()})
-    c.close()
+    v = _tiny_run(tmp_path / "run")
     out = tmp_path / "weights"
     r = run_cli("export_weights", f"--workdir={tmp_path / 'run'}", f"--out={out}",
                 "--name=../weak")
@@ -277,3 +265,121 @@ def test_mixture_weights_register_a_hand_held_scan_pair():
     assert r.success, r.failure
     assert is_success(rte(r.transform, T_gt), rre_deg(r.transform, T_gt)), (
         rte(r.transform, T_gt), rre_deg(r.transform, T_gt))
+
+
+def _shipped_files() -> set[str]:
+    """The file names of every weights shipped in featnet_jax/weights/."""
+    return {f for name in pretrained.available_weights() for f in pretrained.weights_files(name)}
+
+
+def test_shipped_files_match_their_digests():
+    """featnet_jax/weights/SHA256SUMS holds the digest of every shipped file, and the files are
+    those: re-exporting a shipped model (export_weights --overwrite) updates it consciously."""
+    if not pretrained.available_weights():
+        pytest.skip("no weights shipped in featnet_jax/weights/ yet")
+    assert set(pretrained.read_digests()) == _shipped_files()
+    for name in pretrained.available_weights():
+        assert pretrained.modified_files(name) == (), name
+
+
+def test_a_modified_copy_of_the_shipped_weights_is_detected(tmp_path, monkeypatch):
+    """A named file that differs from its shipped digest loads with one warning naming it, and
+    load_model's description says "modified"; unchanged files load without a warning."""
+    import shutil
+    import warnings
+
+    if "weak" not in pretrained.available_weights():
+        pytest.skip("no weak weights shipped in featnet_jax/weights/")
+    copy = tmp_path / "weights"
+    shutil.copytree(pretrained.DEFAULT_WEIGHTS_DIR, copy)
+    v, cfg = pretrained.load_named("weak", check=False, directory=copy)
+    v["params"] = jax.tree_util.tree_map(lambda x: x + 1e-3, v["params"])
+    save_variables(copy, v, cfg, metadata={"note": "re-exported"}, name="weak")
+    with pytest.warns(pretrained.ModifiedWeightsWarning) as record:
+        pretrained.load_named("weak", check=False, directory=copy)
+    assert len(record) == 1
+    assert str(record[0].message) == (
+        f"{copy / 'weak.msgpack'}, {copy / 'weak_config.json'}: not the shipped files (SHA-256 "
+        f"differs from {copy / 'SHA256SUMS'}: modified, e.g. written over by export_weights); "
+        "loaded anyway")
+    (copy / "weak.msgpack").write_bytes((pretrained.DEFAULT_WEIGHTS_DIR / "weak.msgpack")
+                                        .read_bytes())
+    assert pretrained.modified_files("weak", copy) == (copy / "weak_config.json",)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", pretrained.ModifiedWeightsWarning)
+        pretrained.load_named("default", check=False, directory=copy)     # as shipped
+    monkeypatch.setattr(pretrained, "DEFAULT_WEIGHTS_DIR", copy)
+    with pytest.warns(pretrained.ModifiedWeightsWarning,
+                      match=r"^featnet_jax/weights/weak_config\.json: not the shipped file "):
+        description = pretrained.load_model(weights="weak")[2]
+    assert description == "weak (featnet_jax/weights), modified: not the shipped files"
+    assert pretrained.load_model()[2] == pretrained.DEFAULT_WEIGHTS_NAME
+
+
+def _tiny_run(workdir, seed: int = 3) -> dict:
+    """A training run's checkpoint (phase full, step 5) of FeatNet(TINY) variables in
+    ``workdir``; returns the variables."""
+    import optax
+    from flax.training import train_state
+
+    from featnet_jax.checkpointing import PhaseCheckpointer, phase_dir
+
+    class State(train_state.TrainState):
+        batch_stats: dict
+
+    v = _model_variables(seed)
+    state = State.create(apply_fn=None, params=v["params"], tx=optax.sgd(1.0),
+                         batch_stats=v["batch_stats"])
+    c = PhaseCheckpointer(phase_dir(workdir, "full"), async_save=False)
+    c.save(5, state, jax.random.key(0), {"phase": "full", "model_config": TINY.to_dict()})
+    c.close()
+    return v
+
+
+def test_export_weights_refuses_to_overwrite(tmp_path):
+    """export_weights writes over existing weights files only with --overwrite (issue 27: the
+    help's first example replaced the shipped default); into a copy of the shipped folder it
+    says they are the shipped weights, and after --overwrite that they no longer match."""
+    import shutil
+
+    from _cli import run_cli
+
+    v = _tiny_run(tmp_path / "run")
+    out = tmp_path / "mine"
+    (out / "default.msgpack").parent.mkdir()
+    (out / "default.msgpack").write_bytes(b"mine")
+    r = run_cli("export_weights", f"--workdir={tmp_path / 'run'}", f"--out={out}")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.strip().splitlines()[-1] == (
+        f"error: {out / 'default.msgpack'}: already exists; pass --overwrite to replace it, or "
+        "a new --out folder")
+    assert (out / "default.msgpack").read_bytes() == b"mine"
+    r = run_cli("export_weights", f"--workdir={tmp_path / 'run'}", f"--out={out}", "--overwrite")
+    assert r.returncode == 0, r.stderr
+    _assert_trees_equal(pretrained.load_named("default", directory=out)[0], v)
+    if not pretrained.available_weights():
+        return
+    shipped = tmp_path / "shipped"
+    shutil.copytree(pretrained.DEFAULT_WEIGHTS_DIR, shipped)
+    r = run_cli("export_weights", f"--workdir={tmp_path / 'run'}", f"--out={shipped}")
+    assert r.returncode == 2, r.stderr
+    assert (f"{shipped / 'default.msgpack'}: already exists (weights shipped with the package); "
+            "pass --overwrite") in r.stderr
+    assert pretrained.modified_files("default", shipped) == ()
+    r = run_cli("export_weights", f"--workdir={tmp_path / 'run'}", f"--out={shipped}",
+                "--overwrite")
+    assert r.returncode == 0, r.stderr
+    assert f"no longer match {shipped / 'SHA256SUMS'}" in r.stdout
+    assert len(pretrained.modified_files("default", shipped)) == 2
+
+
+def test_export_weights_help_examples_write_to_new_folders():
+    """No example of export_weights --help writes into featnet_jax/weights."""
+    import re
+
+    from _cli import run_cli
+
+    r = run_cli("export_weights", "--help")
+    assert r.returncode == 0, r.stderr
+    examples = re.findall(r"--out=(\S+)", r.stdout.split("flags:")[0])
+    assert examples and not any("featnet_jax" in e for e in examples), examples

@@ -50,7 +50,7 @@ def test_register_files_outputs(checkpoint, clouds, tmp_path):
     np.testing.assert_allclose(T[:3, 3], t, atol=0.05)
     np.testing.assert_allclose(T[:3, :3], np.eye(3), atol=0.01)
     assert res["success"] and res["keypoints_src"] <= 64 and res["num_inliers"] >= 3
-    assert set(res["timing_s"]) >= {"features_src", "features_tgt", "ransac", "icp"}
+    assert set(res["timing_s"]) >= {"features_src", "features_tgt", "ransac", "dense_check"}
     f_src = np.fromfile(feat / "src.bin", np.float32).reshape(-1, 35)   # x y z f_1..f_32
     f_tgt = np.fromfile(feat / "tgt.bin", np.float32).reshape(-1, 35)
     assert len(f_src) == res["keypoints_src"]

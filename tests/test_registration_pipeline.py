@@ -1,7 +1,7 @@
 """featnet_jax.pipeline (register two clouds end to end) in-process, with what it uses: cloud
 loading and feature files (featnet_jax.io), the example dataset behind the registry, and the
 command line's imports (no simulator unless --demo). The preparation of a cloud alone:
-tests/test_preparation.py; ICP's keep-or-not rule alone: tests/test_refinement.py."""
+tests/test_preparation.py; ICP alone: tests/test_refinement.py; the trust rule alone: tests/test_verification.py."""
 from __future__ import annotations
 
 import json
@@ -15,8 +15,8 @@ from _cli import EXAMPLE, REPO, random_variables
 from _street import street_pair
 
 from featnet_jax import pipeline
-from featnet_jax.acceptance import (ACCEPT_STATISTIC, ACCEPT_THRESHOLD, STATISTICS, Evidence,
-                                    rejection_reason)
+from featnet_jax.acceptance import (ACCEPT_STATISTIC, ACCEPT_THRESHOLD, STATISTICS,
+                                    TRUST_STATISTICS, Evidence, rejection_reason)
 from featnet_jax.config import RansacConfig
 from featnet_jax.datasets import DATASETS, ExampleDataset, get_dataset
 from featnet_jax.errors import DatasetError
@@ -24,8 +24,8 @@ from featnet_jax.geometry import rre_deg, rte
 from featnet_jax.features import Features
 from featnet_jax.io import features_array, load_cloud, save_features
 from featnet_jax.preparation import Preparation
-from featnet_jax.refinement import IcpResult
 from featnet_jax.registration import RegistrationResult
+from featnet_jax.verification import Verification
 
 SHIFT = np.array([4.0, -3.0, 0.5], np.float32)
 RANSAC = RansacConfig(max_iterations=1000)
@@ -72,10 +72,12 @@ def test_register_recovers_a_shift_with_icp(model, pair):
                        "keypoints_tgt", "putative_matches", "num_inliers", "inlier_ratio",
                        "ransac_iterations", "ransac_hit_cap", "ransac_threshold",
                        "null_inliers", "inlier_excess", "preparation",
-                       "config", "ransac", "icp", "timing_s"]
+                       "config", "ransac", "icp", "trust", "timing_s"]
     assert d["inlier_excess"] == r.num_inliers - r.null_inliers == r.evidence.inlier_excess
     assert set(d["timing_s"]) == {"prepare", "features_src", "features_tgt", "ransac", "null",
-                                  "icp"}
+                                  "distinct_mode", "dense_check"}
+    assert d["trust"]["answer"] == ("icp" if r.icp.kept else "ransac")
+    assert set(d["trust"]["statistics"]) == set(TRUST_STATISTICS)
     assert d["ransac"]["transform"] == r.transform_ransac.tolist()
     assert set(d["ransac"]) == {"transform", "fitness", "inlier_rmse"}
     assert set(d["icp"]) == {"transform", "fitness", "inlier_rmse", "kept", "reason"}
@@ -115,22 +117,31 @@ def test_georeferenced_offset_gives_the_same_transform(model, pair, icp):
     np.testing.assert_allclose(r0.transform[:3, 3], SHIFT, atol=0.1)
 
 
-def test_icp_that_wanders_off_is_rejected(model, pair, monkeypatch):
-    """An ICP result with better fitness that moved 3 m from RANSAC's estimate is not kept
-    (the rule alone: tests/test_refinement.py)."""
-    variables, config = model
-    src, tgt = pair
+def _verification(shift_m: float, fitness_icp: float) -> Verification:
+    T_icp = np.eye(4)
+    T_icp[0, 3] = shift_m
+    return Verification(second_inliers=5, second_transform=np.eye(4), inlier_spread=5.0,
+                        keypoint_spread=8.0,
+                        fitness_ransac=0.7, fitness_icp=fitness_icp, rmse_ransac=0.3,
+                        rmse_icp=0.1, icp_transform=T_icp, icp_shift_m=shift_m,
+                        icp_shift_deg=0.0, icp_inliers=30, timing_s={})
 
-    def wandering(s, t, T_init, max_distance=1.0, normal_radius=1.0):
-        T = np.array(T_init, np.float64)
-        T[0, 3] += 3.0
-        return IcpResult(T, 1.0, 0.01)
 
-    monkeypatch.setattr(pipeline, "icp_refine", wandering)
-    r = pipeline.register(src, tgt, variables, config, RANSAC, icp=True, preparation=AS_GIVEN)
-    assert r.success and not r.icp.kept and "moved" in r.icp.reason
-    np.testing.assert_array_equal(r.transform, r.transform_ransac)
-    assert r.to_dict()["icp"]["kept"] is False
+def test_decide_answers_with_the_better_fit_and_judges_it():
+    """``--icp``: ICP's transform is the answer when it fits the dense clouds better, however
+    far it moved (no fixed limit; the trust rule judges it with ICP's own keypoint support);
+    without ``--icp`` RANSAC's transform is the answer and ICP's move is evidence."""
+    v = _verification(3.0, 0.96)
+    T_r = np.eye(4)
+    T, outcome, trust = pipeline.decide(v, 27, 800, 5, T_r, icp=True)
+    assert outcome.kept and trust.answer == "icp" and trust.num_inliers == 30
+    np.testing.assert_array_equal(T, v.icp_transform)
+    assert "ICP's transform kept" in outcome.reason and "3.00 m" in outcome.reason
+    T, outcome, trust = pipeline.decide(v, 27, 800, 5, T_r, icp=False)
+    assert outcome is None and trust.answer == "ransac" and trust.num_inliers == 27
+    np.testing.assert_array_equal(T, T_r)
+    T, outcome, trust = pipeline.decide(_verification(0.1, 0.6), 27, 800, 5, T_r, icp=True)
+    assert not outcome.kept and trust.answer == "ransac" and "below RANSAC's" in outcome.reason
 
 
 def test_untrusted_evidence_is_a_failure():

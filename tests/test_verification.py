@@ -107,7 +107,8 @@ def test_verify_correct_and_offset_estimates():
 
 def _evidence(**kw) -> acc.TrustEvidence:
     base = dict(answer="ransac", num_inliers=80, num_matches=1024, null_inliers=6,
-                second_inliers=8, inlier_spread=6.0, fitness_ransac=0.8, fitness_icp=0.82,
+                second_inliers=8, inlier_spread=6.0, keypoint_spread=8.0, fitness_ransac=0.8,
+                fitness_icp=0.82,
                 icp_shift_m=0.1, icp_shift_deg=0.3)
     base.update(kw)
     return acc.TrustEvidence(**base)
@@ -141,7 +142,8 @@ def test_trust_failure_names_the_failing_bound(stat, value, phrase):
 def test_icp_answer_and_record_evidence_agree():
     assert acc.icp_answer(0.7, 0.96) == "icp" and acc.icp_answer(0.9, 0.8) == "ransac"
     rec = {"num_inliers": 27, "num_matches": 800, "null_inliers": 5, "second_inliers": 22,
-           "inlier_spread": 2.0, "fitness_ransac": 0.735, "fitness_icp": 0.965,
+           "inlier_spread": 2.0, "keypoint_spread": 6.0, "fitness_ransac": 0.735,
+           "fitness_icp": 0.965,
            "icp_shift_m": 2.77, "icp_shift_deg": 9.55, "icp_inliers": 19}
     e_r = acc.evidence_of_record(rec, "ransac")
     e_i = acc.evidence_of_record(rec, "icp")

@@ -193,7 +193,9 @@ def aggregate_registration(records: Iterable[Mapping[str, Any]],
     ``rte_std``, ``rre_mean``, ``rre_std`` (over the successful pairs, as the paper),
     ``rte_mean_all``, ``rre_mean_all`` (over all pairs), ``avg_iterations`` (all pairs),
     ``time_per_cloud_s``, ``precision_1m`` (pooled over pairs: correct at 1 m / keypoints in
-    overlap), ``precision_curve`` (list over ``thresholds``) and ``thresholds``.
+    overlap), ``precision_curve`` (list over ``thresholds``) and ``thresholds``; when the records
+    carry ``trusted`` (``register``'s trust rule, issue 26), ``trusted_rate`` (0..1, all pairs),
+    ``correct_trusted`` (successful pairs trusted) and ``wrong_trusted`` (failed pairs trusted).
     """
     records = list(records)
     n = len(records)
@@ -219,7 +221,19 @@ def aggregate_registration(records: Iterable[Mapping[str, Any]],
         "precision_1m": float(curve[i1]),
         "precision_curve": [float(c) for c in curve],
         "thresholds": [float(t) for t in thresholds],
+        **_trust_figures(records),
     }
+
+
+def _trust_figures(records: list[Mapping[str, Any]]) -> dict[str, Any]:
+    """``trusted_rate``, ``correct_trusted``, ``wrong_trusted`` of records with ``trusted``
+    (None values: not judged); NaN / 0 without them."""
+    judged = [r for r in records if r.get("trusted") is not None]
+    if not judged:
+        return {"trusted_rate": float("nan"), "correct_trusted": 0, "wrong_trusted": 0}
+    return {"trusted_rate": sum(bool(r["trusted"]) for r in judged) / len(judged),
+            "correct_trusted": sum(bool(r["trusted"]) and r["success"] for r in judged),
+            "wrong_trusted": sum(bool(r["trusted"]) and not r["success"] for r in judged)}
 
 
 def _fmt(x: float, spec: str) -> str:
@@ -231,14 +245,16 @@ def results_markdown(results: Mapping[str, Mapping[str, Any]], title: str,
     """A table like the paper's Table 2 (RTE, RRE, success, iterations) plus precision at 1 m."""
     names = names or {}
     lines = [f"# {title}", "",
-             "| Method | RTE (m) | RRE (deg) | Success | Avg # iter | Precision @1 m | "
-             "RTE all (m) | RRE all (deg) | Time/cloud (s) | Pairs |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| Method | RTE (m) | RRE (deg) | Success | Trusted (wrong) | Avg # iter | "
+             "Precision @1 m | RTE all (m) | RRE all (deg) | Time/cloud (s) | Pairs |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for key, r in results.items():
         lines.append(
             f"| {names.get(key, key)} | {_fmt(r['rte_mean'], '.3f')} ± {_fmt(r['rte_std'], '.3f')} "
             f"| {_fmt(r['rre_mean'], '.2f')} ± {_fmt(r['rre_std'], '.2f')} "
-            f"| {_fmt(100 * r['success_rate'], '.2f')} % | {_fmt(r['avg_iterations'], '.0f')} "
+            f"| {_fmt(100 * r['success_rate'], '.2f')} % "
+            f"| {_fmt(100 * r.get('trusted_rate', float('nan')), '.1f')} % "
+            f"({r.get('wrong_trusted', 0)}) | {_fmt(r['avg_iterations'], '.0f')} "
             f"| {_fmt(100 * r['precision_1m'], '.1f')} % | {_fmt(r['rte_mean_all'], '.3f')} "
             f"| {_fmt(r['rre_mean_all'], '.2f')} | {_fmt(r['time_per_cloud_s'], '.3f')} "
             f"| {r['num_pairs']} |")
@@ -247,7 +263,9 @@ def results_markdown(results: Mapping[str, Mapping[str, Any]], title: str,
               f"RRE < {SUCCESS_RRE:g} deg); 'all' columns average over every pair. "
               f"{RRE_DEFINITION}. Precision @1 m (paper Fig. 4): of the keypoints of cloud 1 within "
               f"{OVERLAP_RADIUS} m of the warped cloud 2, the share whose nearest descriptor in "
-              "cloud 2 lies within 1 m of its true position. No ICP.", ""]
+              "cloud 2 lies within 1 m of its true position. No ICP. Trusted: the pairs "
+              "`register`'s trust rule accepts (featnet_jax/acceptance.py, calibrated on "
+              "3DFeat-Net features), in brackets those trusted although registered wrongly.", ""]
     return "\n".join(lines)
 
 

@@ -29,16 +29,18 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from featnet_jax.config import FeatNetConfig, RansacConfig
+from featnet_jax.acceptance import trust_evidence, trust_failure
+from featnet_jax.config import MIN_KEYPOINTS, FeatNetConfig, RansacConfig
 from featnet_jax.errors import DatasetError
 from featnet_jax.evaluation import metrics
 from featnet_jax.evaluation.baselines import (METHODS, BaselineConfig, compute_features,
                                               estimate_normals, fpfh_descriptors)
 from featnet_jax.evaluation.cluster_validation import TABLE1_RADIUS, ClusterValidation
 from featnet_jax.evaluation.fpr import fpr95
-from featnet_jax.features import Features, valid_rows
+from featnet_jax.features import Features, to_numpy, valid_rows
 from featnet_jax.geometry import random_yaw_transform, rre_deg, rte
-from featnet_jax.registration import register_features
+from featnet_jax.registration import register_features, registration_null
+from featnet_jax.verification import verify
 
 #: Order used to derive per-method seeds (stable when methods are added or a subset is chosen).
 METHOD_ORDER = list(METHODS)
@@ -49,7 +51,8 @@ METHOD_ORDER = list(METHODS)
 MATCH_DIRECTIONS = ("1to2", "2to1")
 
 #: Columns of pairs.csv.
-PAIR_FIELDS = ["method", "pair", "idx1", "idx2", "trial", "success", "rte", "rre", "iterations",
+PAIR_FIELDS = ["method", "pair", "idx1", "idx2", "trial", "success", "trusted", "rte", "rre",
+               "iterations",
                "num_inliers", "num_matches", "keypoints1", "keypoints2", "n_overlap",
                "correct_1m", "precision_1m", "time_per_cloud_s", "ransac_s"]
 
@@ -155,7 +158,7 @@ def evaluate_pair(points1: np.ndarray, points2: np.ndarray, T_2to1: np.ndarray,
                                      baseline_config))
         t1 = time.perf_counter()
         rec = register_and_score(f1, f2, points2, T_2to1, k_ransac, ransac_config, thresholds,
-                                 match_direction)
+                                 match_direction, points1=points1)
         records.append({"method": method, **rec, "time_per_cloud_s": (t1 - t0) / 2})
     return records
 
@@ -172,24 +175,30 @@ def method_streams(rng_seed: Sequence[int], method: str) -> tuple[np.random.Gene
 def register_and_score(f1: Features, f2: Features, points2: np.ndarray, T_2to1: np.ndarray,
                        key: jax.Array, ransac_config: RansacConfig,
                        thresholds: np.ndarray = metrics.DEFAULT_THRESHOLDS,
-                       match_direction: str = MATCH_DIRECTIONS[0]) -> dict[str, Any]:
+                       match_direction: str = MATCH_DIRECTIONS[0],
+                       points1: np.ndarray | None = None) -> dict[str, Any]:
     """Steps 3-4 of the protocol for one pair's features (see :func:`evaluate_pair`): matching
     and RANSAC in ``match_direction`` with ``key``, RTE / RRE against ``T_2to1``, success and
     the Fig. 4 precision counts (``points2 (N2, 3)``: all of cloud 2, for the overlap test).
+    With ``points1 (N1, 3)`` also ``trusted``: whether ``register``'s trust rule accepts the
+    result (:func:`trusted`), judged as ``register`` judges it.
 
     Returns the record fields of :func:`evaluate_pair` but ``method`` and ``time_per_cloud_s``.
     """
     t1 = time.perf_counter()
     if match_direction == "1to2":
+        pair = (f1, f2, points1, points2)
         res = jax.block_until_ready(register_features(f1, f2, key, ransac_config))
         T_est = np.linalg.inv(np.asarray(res.transform, np.float64))
     elif match_direction == "2to1":
+        pair = (f2, f1, points2, points1)
         res = jax.block_until_ready(register_features(f2, f1, key, ransac_config))
         T_est = np.asarray(res.transform, np.float64)
     else:
         raise ValueError(f"match_direction {match_direction!r}: choose one of "
                          f"{', '.join(MATCH_DIRECTIONS)}")
     t2 = time.perf_counter()
+    trust = None if points1 is None else trusted(*pair, res, key, ransac_config)
     e_t, e_r = rte(T_est, T_2to1), rre_deg(T_est, T_2to1)
     kp1, d1 = valid_rows(f1)
     kp2, d2 = valid_rows(f2)
@@ -197,6 +206,7 @@ def register_and_score(f1: Features, f2: Features, points2: np.ndarray, T_2to1: 
     i1 = metrics.threshold_index(thresholds, 1.0)
     return {
         "success": bool(res.success) and metrics.is_success(e_t, e_r),
+        "trusted": trust,
         "model_found": bool(res.success),
         "rte": e_t, "rre": e_r,
         "iterations": int(res.iterations),
@@ -208,6 +218,25 @@ def register_and_score(f1: Features, f2: Features, points2: np.ndarray, T_2to1: 
         "precision_1m": float(correct[i1] / n_ov) if n_ov else float("nan"),
         "ransac_s": t2 - t1,
     }
+
+
+def trusted(f_src: Features, f_tgt: Features, points_src: np.ndarray, points_tgt: np.ndarray,
+            result, key: jax.Array, ransac_config: RansacConfig) -> bool:
+    """Whether ``register``'s rule trusts ``result`` (:func:`register_features` of ``f_src``
+    into ``f_tgt``, local clouds ``points_src (N1, 3)``, ``points_tgt (N2, 3)``): enough
+    keypoints and a model (:data:`featnet_jax.config.MIN_KEYPOINTS`), then
+    :func:`featnet_jax.acceptance.trust_failure` of its evidence (chance consensus and
+    :func:`featnet_jax.verification.verify`), RANSAC's answer."""
+    if (min(int(f_src.num_valid), int(f_tgt.num_valid)) < MIN_KEYPOINTS
+            or not bool(result.success)):
+        return False
+    f_src, f_tgt = to_numpy(f_src), to_numpy(f_tgt)
+    null = int(registration_null(f_src, f_tgt, result, key, ransac_config))
+    v = verify(f_src, f_tgt, np.asarray(result.tgt_idx), np.asarray(result.transform, np.float64),
+               np.asarray(points_src, np.float32), np.asarray(points_tgt, np.float32), key,
+               ransac_config)
+    return trust_failure(trust_evidence(int(result.num_inliers), int(result.num_matches), null,
+                                        v)) is None
 
 
 # ------------------------------------------------------------------------------ the loop
@@ -276,7 +305,7 @@ def evaluate_registration(dataset, methods: Sequence[str], variables: Any,
             for r in recs:
                 r.update(pair=p, idx1=i1, idx2=i2, trial=trial)
                 per_method[r["method"]].append(
-                    {k: r[k] for k in ("rte", "rre", "success", "iterations",
+                    {k: r[k] for k in ("rte", "rre", "success", "trusted", "iterations",
                                        "time_per_cloud_s", "n_overlap", "correct")})
                 if writer is not None:
                     writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v)

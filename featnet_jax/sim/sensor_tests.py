@@ -371,6 +371,15 @@ def cell_finished(cell_dir: str | os.PathLike, settings: dict) -> bool:
     return False
 
 
+def scan_pair(cell: Cell, seed: int, pair: int, scenes: Mapping[str, SceneKind] = SCENES
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """Pair ``pair`` of ``cell`` in the set of ``seed``, in memory, as :func:`generate_cell`
+    writes it: ``(cloud_a (M1, 6) float32, cloud_b (M2, 6) float32, T (4, 4) mapping cloud_b
+    into cloud_a's frame, record)`` (clouds ``2 * pair`` and ``2 * pair + 1`` of the cell)."""
+    (a, b), record = _scan_pair(cell, scenes[cell.scene], seed, pair)
+    return a[0], b[0], pair_transform(a[1], a[2], b[1], b[2]), record
+
+
 def generate_cell(out: str | os.PathLike, cell: Cell, seed: int, pairs: int = DEFAULT_PAIRS,
                   scenes: Mapping[str, SceneKind] = SCENES, bar=None) -> dict:
     """Write (or skip, when finished) the cell ``out/<sensor>/<scene>/``; returns its summary.
@@ -394,10 +403,10 @@ def generate_cell(out: str | os.PathLike, cell: Cell, seed: int, pairs: int = DE
     test_dir = cell_dir / "test_models"
     records, gts = [], []
     for i in range(pairs):
-        (a, b), record = _scan_pair(cell, kind, seed, i)
-        for k, (cloud, _, _) in enumerate((a, b)):
+        cloud_a, cloud_b, T, record = scan_pair(cell, seed, i, scenes)
+        for k, cloud in enumerate((cloud_a, cloud_b)):
             write_bin(str(test_dir / f"{2 * i + k}.bin"), cloud)
-        gts.append((2 * i, 2 * i + 1, pair_transform(a[1], a[2], b[1], b[2])))
+        gts.append((2 * i, 2 * i + 1, T))
         records.append(record)
         if bar is not None:
             bar.update()
