@@ -9,6 +9,7 @@ Wrong answers = aliased + non-overlapping.
 """
 from __future__ import annotations
 
+import dataclasses
 import glob
 import itertools
 import json
@@ -24,8 +25,13 @@ from featnet_jax.verification import inlier_spread
 MAX_WRONG_TRUSTED = 0.01        # pooled and per scene kind
 MAX_WRONG_TRUSTED_CELL = 0.03   # per sensor x scene cell
 MIN_CORRECT_TRUSTED = 0.97
+#: The pooled share of wrong answers trusted the fit aims at on the calibration set (below the
+#: 1 % target, for the validation set's sake).
+AIM_WRONG = 0.008
+#: The guard every rule keeps: the count-only rule against clouds of other places (issue 18).
+GUARD = {"inlier_excess": 16.0}
 #: Quantiles of the correct pairs' values tried as thresholds of each statistic.
-QUANTILES = np.r_[0.0, np.linspace(0.0025, 0.06, 24)]
+QUANTILES = np.r_[0.0, np.linspace(0.005, 0.12, 24), np.linspace(0.14, 0.4, 14)]
 
 
 def load(paths, cache_dir: str | None = None) -> list[dict]:
@@ -146,18 +152,19 @@ def _rates(ok: np.ndarray, ids: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def objective(ok: np.ndarray, p: Problem) -> float:
-    """True accept, penalised by every target of issue 26 the set misses (the fitting aim):
-    wrong answers trusted pooled and per scene kind (aimed at half of 1 %), per cell (half of
-    3 %), and correct answers trusted per scene kind below 97 %."""
+    """Correct answers trusted, penalised by every target of issue 26 the set misses (the
+    fitting aim; a wrong answer trusted is the worse error, so its targets weigh most): wrong
+    answers trusted pooled (aimed at :data:`AIM_WRONG`), per scene kind (1 %) and per cell
+    (3 %), and correct answers trusted per scene kind below 97 %."""
     pooled_c = ok[p.correct].mean() if p.correct.any() else 0.0
     pooled_w = ok[p.wrong].mean() if p.wrong.any() else 0.0
-    pen = 20 * max(0.0, pooled_w - MAX_WRONG_TRUSTED * 0.5)
+    pen = 100 * max(0.0, pooled_w - AIM_WRONG)
     sw = _rates(ok, p.scene, p.wrong)
     sc = _rates(ok, p.scene, p.correct)
     cw = _rates(ok, p.cell, p.wrong)
-    pen += 5 * np.nansum(np.maximum(0.0, sw - MAX_WRONG_TRUSTED * 0.5))
+    pen += 10 * np.nansum(np.maximum(0.0, sw - MAX_WRONG_TRUSTED))
     pen += 0.3 * np.nansum(np.maximum(0.0, MIN_CORRECT_TRUSTED - sc))
-    pen += 2 * np.nansum(np.maximum(0.0, cw - MAX_WRONG_TRUSTED_CELL * 0.5))
+    pen += 3 * np.nansum(np.maximum(0.0, cw - MAX_WRONG_TRUSTED_CELL))
     return float(pooled_c - pen)
 
 
@@ -171,6 +178,8 @@ def fit(p: Problem, names, start: dict[str, float], rounds: int = 4):
         for n in names:
             col = p.stats[p.correct, NAMES.index(n)]
             cands = np.unique(np.r_[np.quantile(col, QUANTILES), -np.inf])
+            if n in GUARD:   # the guard against other places is never loosened
+                cands = np.unique(np.r_[cands[cands >= signed(GUARD)[n]], signed(GUARD)[n]])
             for c in cands:
                 trial = {**th, n: float(c)}
                 o = objective(accepted(p.stats, trial), p)
@@ -181,6 +190,11 @@ def fit(p: Problem, names, start: dict[str, float], rounds: int = 4):
     return {k: v for k, v in th.items() if np.isfinite(v)}, best
 
 
+#: Statistics a rule may use. Not the dense fitness: it is the overlap share of the two crops,
+#: which depends on how a scan was cropped and how far apart the scans are as much as on
+#: whether the answer is right (the real Oxford example pair, registered correctly, reads
+#: 0.800; the simulated cells' correct pairs range over 0.5-1.0).
+RULE_CANDIDATES = [n for n in NAMES if n != "fitness"]
 #: Statistics a rule may combine with ``inlier_excess`` (the guard against other places), at
 #: most :data:`MAX_EXTRA` of them, chosen by cross-validation within the calibration set.
 MAX_EXTRA = 3
@@ -191,7 +205,7 @@ def choose_rule(p: Problem, records: list[dict]) -> tuple[dict, list[str]]:
     (folds by layout: the parity of the source cloud's pair), then their thresholds fitted on
     all of it. Returns ``(signed thresholds, report lines)``."""
     fold = np.asarray([(r["src"][1] // 2) % 2 for r in records])
-    others = [n for n in NAMES if n != "inlier_excess"]
+    others = [n for n in RULE_CANDIDATES if n != "inlier_excess"]
     scored = []
     for k in range(MAX_EXTRA + 1):
         for extra in itertools.combinations(others, k):
@@ -211,6 +225,129 @@ def choose_rule(p: Problem, records: list[dict]) -> tuple[dict, list[str]]:
     return th, lines
 
 
+@dataclasses.dataclass(frozen=True)
+class TrustScore:
+    """The alternative kind of rule compared (and not kept: see the cross-validation): a linear
+    score of the signed statistics (a logistic regression of "correct" against "wrong" answers):
+    ``bias + sum_i weight_i * clip((direction_i * value_i - mean_i) / scale_i, +-CLIP)``; an
+    answer is trusted when the score reaches ``threshold``.
+
+    Attributes:
+      names: the statistics. mean, scale: their standardisation (signed values, calibration
+        set). weights, bias: the regression. threshold: the calibrated cut.
+    """
+
+    names: tuple[str, ...]
+    mean: tuple[float, ...]
+    scale: tuple[float, ...]
+    weights: tuple[float, ...]
+    bias: float
+    threshold: float
+
+    #: Standardised values are clipped to this many scales (an ICP that diverged 300 m away
+    #: or 500 inliers weigh as much as a clear case, no more).
+    CLIP = 4.0
+
+    def contributions(self, evidence: acc.TrustEvidence) -> dict[str, float]:
+        """Each statistic's term of the score (``weight * clipped standardised value``)."""
+        out = {}
+        for n, m, sc, w in zip(self.names, self.mean, self.scale, self.weights):
+            z = (acc.TRUST_STATISTICS[n] * evidence.statistic(n) - m) / sc
+            out[n] = w * float(np.clip(z, -self.CLIP, self.CLIP))
+        return out
+
+    def value(self, evidence: acc.TrustEvidence) -> float:
+        """The score of ``evidence`` (log-odds that the answer is correct, as calibrated)."""
+        return self.bias + sum(self.contributions(evidence).values())
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+#: Ridge penalty of the logistic regression (on standardised statistics).
+RIDGE = 1e-2
+
+
+def fit_score(p: Problem, guard: dict[str, float]) -> TrustScore:
+    """Logistic regression of correct (1) against wrong (0) answers on the signed statistics of
+    the pairs passing ``guard`` (signed thresholds), Newton's method with a small ridge; its
+    threshold from :func:`choose_threshold`."""
+    keep = accepted(p.stats, guard)
+    cols = [NAMES.index(n) for n in RULE_CANDIDATES]
+    X, y = p.stats[keep][:, cols], p.correct[keep].astype(float)
+    mean, scale = X.mean(0), X.std(0) + 1e-9
+    Z = np.c_[np.clip((X - mean) / scale, -TrustScore.CLIP, TrustScore.CLIP),
+              np.ones(len(X))]
+    w = np.zeros(Z.shape[1])
+    for _ in range(100):
+        q = 1.0 / (1.0 + np.exp(-Z @ w))
+        g = Z.T @ (q - y) + RIDGE * np.r_[w[:-1], 0.0]
+        H = (Z * (q * (1 - q))[:, None]).T @ Z + RIDGE * np.eye(len(w))
+        step = np.linalg.solve(H, g)
+        w -= step
+        if np.max(np.abs(step)) < 1e-8:
+            break
+    score = TrustScore(tuple(RULE_CANDIDATES), tuple(map(float, mean)),
+                           tuple(map(float, scale)),
+                           tuple(map(float, w[:-1])), float(w[-1]), 0.0)
+    return dataclasses.replace(score, threshold=choose_threshold(p, guard, score))
+
+
+def score_values(p: Problem, score: TrustScore) -> np.ndarray:
+    """The score of every pair of ``p`` (signed statistics in NAMES order)."""
+    cols = [NAMES.index(n) for n in score.names]
+    z = np.clip((p.stats[:, cols] - np.asarray(score.mean)) / np.asarray(score.scale),
+                -TrustScore.CLIP, TrustScore.CLIP)
+    return score.bias + z @ np.asarray(score.weights)
+
+
+def choose_threshold(p: Problem, guard: dict[str, float], score: TrustScore) -> float:
+    """The lowest threshold at which the calibration set meets the aims: wrong answers trusted
+    at most :data:`AIM_WRONG` pooled, :data:`MAX_WRONG_TRUSTED` per scene kind and
+    :data:`MAX_WRONG_TRUSTED_CELL` per cell."""
+    base = accepted(p.stats, guard)
+    values = score_values(p, score)
+    for t in np.unique(values[base & p.wrong]).tolist() + [np.inf]:
+        t = float(np.nextafter(t, np.inf))
+        ok = base & (values >= t)
+        if (ok[p.wrong].mean() <= AIM_WRONG
+                and np.nanmax(_rates(ok, p.scene, p.wrong)) <= MAX_WRONG_TRUSTED
+                and np.nanmax(_rates(ok, p.cell, p.wrong)) <= MAX_WRONG_TRUSTED_CELL):
+            return t
+    return float("inf")
+
+
+def score_accepted(stats: np.ndarray, guard: dict[str, float], score: TrustScore
+                   ) -> np.ndarray:
+    out = object.__new__(Problem)
+    out.stats = stats
+    return accepted(stats, guard) & (score_values(out, score) >= score.threshold)
+
+
+def cross_validate(p: Problem, records: list[dict], guard: dict[str, float],
+                   conj_names: list[str]) -> list[str]:
+    """Both kinds of rule fitted on one fold of the calibration set (by layout) and scored on
+    the other: correct and wrong answers trusted."""
+    fold = np.asarray([(r["src"][1] // 2) % 2 for r in records])
+    lines = ["\ntwo-fold cross-validation inside the calibration set (fit on one fold, "
+             "figures on the other; correct trusted / wrong trusted):"]
+    for name in ("bounds", "score"):
+        row = []
+        for f in (0, 1):
+            tr, te = p.subset(fold == f), p.subset(fold != f)
+            if name == "bounds":
+                th, _ = fit(tr, conj_names, {"inlier_excess": 16.0})
+                ok = accepted(te.stats, th)
+            else:
+                sc = fit_score(tr, guard)
+                ok = score_accepted(te.stats, guard, sc)
+            row.append(f"{ok[te.correct].mean():.1%} / {ok[te.wrong].mean():.2%}")
+        label = ("bounds on " + " + ".join(conj_names) if name == "bounds"
+                 else "guard + logistic score of all statistics")
+        lines.append(f"  {label}: fold 0 -> 1 {row[0]}, fold 1 -> 0 {row[1]}")
+    return lines
+
+
 def _fmt(t) -> str:
     return f"{_share(t):6.1%} ({t[0]}/{t[1]})"
 
@@ -225,10 +362,11 @@ def table(title, fig) -> list[str]:
 
 
 def analyse(args) -> None:
-    """Print (and with ``--markdown`` write) the separation of each statistic, the old and the
-    shipped rule, and the rule fitted on the calibration set (RANSAC's answer) with its
-    figures on the validation set for ``register``'s and ``register --icp``'s answers; the last
-    line is the fitted rule as JSON (what ``acceptance.TRUST_RULE`` holds)."""
+    """Print (and with ``--markdown`` write) the separation of each statistic, two kinds of
+    rule fitted on the calibration set for RANSAC's answer (bounds on a few statistics chosen by
+    cross-validation; the guard and a logistic score of all statistics), their cross-validated
+    figures, and the validation set's figures of the old rule and both, for ``register``'s and
+    ``register --icp``'s answers. The last line is both rules as JSON."""
     cal, val = load(args.calibration, args.cache_dir), load(args.validation, args.cache_dir)
     lines = []
     sc, lc, rc = labelled(cal, "ransac")
@@ -244,26 +382,34 @@ def analyse(args) -> None:
     problem = Problem(sc, lc, rc)
     th, chosen = choose_rule(problem, rc)
     lines += chosen
-    rule = signed(th)
-    lines.append(f"\nfitted on the calibration set: {json.dumps(rule)} (objective "
-                 f"{objective(accepted(sc, th), problem):.4f})")
-    lines += table("fitted rule, calibration set, pooled", figures(accepted(sc, th), lc, rc))
-    rules = (("old rule (inlier_excess >= 16)", {"inlier_excess": 16}),
-             ("shipped rule (acceptance.TRUST_RULE)", acc.TRUST_RULE), ("fitted rule", rule))
+    bounds = signed(th)
+    lines.append(f"\nbounds fitted on the calibration set: {json.dumps(bounds)}")
+    guard = signed(GUARD)
+    score = fit_score(problem, guard)
+    lines.append(f"guard {json.dumps(GUARD)} + score fitted on the calibration set: "
+                 f"{json.dumps(score.to_dict())}")
+    lines += cross_validate(problem, rc, guard, list(th))
+    shipped = signed(acc.TRUST_RULE)
+    rules = {"old rule (inlier_excess >= 16)": lambda st: accepted(st, guard),
+             "bounds": lambda st: accepted(st, th),
+             "shipped (acceptance.TRUST_RULE)": lambda st: accepted(st, shipped),
+             "guard + score": lambda st: score_accepted(st, guard, score)}
+    lines += table("calibration set, pooled", {k: figures(f(sc), lc, rc)["all"]
+                                               for k, f in rules.items()})
     for mode in ("ransac", "icp"):
         sv, lv, rv = labelled(val, mode)
         answer = "register's answer (RANSAC)" if mode == "ransac" else "register --icp's answer"
         lines.append(f"\n===== validation set, {answer} =====")
-        for name, r in rules:
-            lines += table(f"{name}, pooled", figures(accepted(sv, signed(r)), lv, rv))
-        ok = accepted(sv, th)
-        for title, key in (("per scene kind", lambda r: r["scene"]),
-                           ("per sensor", lambda r: r["sensor"]),
-                           ("per cell", lambda r: r["cell"])):
-            lines += table(f"fitted rule, {title}", figures(ok, lv, rv, key))
+        lines += table("pooled", {k: figures(f(sv), lv, rv)["all"] for k, f in rules.items()})
+        for name in ("shipped (acceptance.TRUST_RULE)",):
+            ok = rules[name](sv)
+            for title, key in (("per scene kind", lambda r: r["scene"]),
+                               ("per sensor", lambda r: r["sensor"]),
+                               ("per cell", lambda r: r["cell"])):
+                lines += table(f"{name}, {title}", figures(ok, lv, rv, key))
     text = "\n".join(lines)
     print(text)
     if args.markdown:
         with open(args.markdown, "w") as fh:
             fh.write("```\n" + text + "\n```\n")
-    print(json.dumps({"rule": rule}))
+    print(json.dumps({"bounds": bounds, "guard": GUARD, "score": score.to_dict()}))

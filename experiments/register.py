@@ -23,16 +23,31 @@ Examples:
   python -m experiments.register --src demo_pair/src.npy --tgt demo_pair/tgt.npy --icp \\
       --save_features features/ --voxel_size 0 --num_points 0
 
+  # For scripts: the error against a known transform (--gt), an initial guess (--init: only
+  # matches within --init_radius metres of it), the source cloud aligned into the target's
+  # frame, and the transform as a plain 4x4 text matrix (result_transform.txt beside the JSON;
+  # --transform_out FILE without JSON): numpy.loadtxt("result_transform.txt")
+  python -m experiments.register --src demo_pair/src.npy --tgt demo_pair/tgt.npy \\
+      --gt demo_pair/ground_truth.json --init demo_pair/ground_truth.json --init_radius 5 \\
+      --save_aligned aligned.ply --output result.json
+
 Your own clouds: raw Lidar scans (KITTI velodyne .bin: x y z reflectance), .npy, .ply, .pcd,
 .csv/.xyz/.txt and the other formats of featnet_jax.io are read by extension (--cols for a .bin
 whose column count is ambiguous), e.g. --src scan_a.bin --tgt scan_b.bin. The real Oxford
 example pair of the original 3DFeat-Net (oxford_270.bin, oxford_456.bin, 6 columns) is in the
 example_data/ folder of its repository.
 
+Transform files (--gt, --init): a plain text 4x4 matrix (4 rows of 4 numbers, whitespace or
+commas), 3 rows of 4, one line of 12 or 16 numbers (a KITTI pose line), or JSON with a
+"transform" key (ground_truth.json of --save_pair, a --output result), mapping the source
+file's points into the target file's frame.
+
 Exit status: 0 on success; 2 with a one-line message for bad input (files, flags); 3 when
 registration fails or is not trusted (too few keypoints, no RANSAC model, or evidence below the
-calibrated rule: e.g. clouds that do not overlap); the reason is printed and, with --output,
-written as "failure_reason" beside "success": false.
+calibrated rule: e.g. clouds that do not overlap, or a --init guess that no match agrees with),
+and with --gt also when the answer is outside the success bounds (RTE < 2 m, RRE < 5 deg); the
+reason is printed and, with --output, written as "failure_reason" beside "success": false. The
+outputs (--output, its transform file, --transform_out, --save_aligned) are written either way.
 """
 from __future__ import annotations
 
@@ -54,8 +69,8 @@ from featnet_jax.config import ransac_config
 from featnet_jax.errors import UserError
 from featnet_jax.evaluation.metrics import SUCCESS_RRE, SUCCESS_RTE, is_success, json_safe
 from featnet_jax.geometry import rre_deg, rte
-from featnet_jax.io import save_features
-from featnet_jax.pipeline import register
+from featnet_jax.io import WRITE_EXTENSIONS, read_transform, save_features, write_point_cloud
+from featnet_jax.pipeline import INIT_RADIUS, register
 from featnet_jax.preparation import load_points
 from featnet_jax.pretrained import load_model
 from featnet_jax.refinement import ICP_MAX_DISTANCE
@@ -73,7 +88,28 @@ flags.DEFINE_integer("seed", 0, "Seed of RANSAC (and of the demo pair).")
 define_preparation_flags()
 flags.DEFINE_string("gravity_tgt", None, "The target cloud's gravity vector gx,gy,gz in its own "
                     "frame, when it differs from --gravity (e.g. two hand-held scans).")
-flags.DEFINE_string("output", None, "Write the result as JSON to this file.")
+flags.DEFINE_string("output", None, "Write the result as JSON to this file, and its 4x4 "
+                    "transform as a plain text matrix beside it (result.json -> "
+                    "result_transform.txt; numpy.loadtxt reads it).")
+flags.DEFINE_string("transform_out", None, "Write the 4x4 source -> target transform to this "
+                    "file as a plain text matrix (4 rows, full float64 precision), with or "
+                    "without --output.")
+flags.DEFINE_string("gt", None, "A known source -> target transform (a 4x4 / 3x4 text matrix, "
+                    "12 or 16 numbers on a line, or JSON with a \"transform\" key such as "
+                    "--save_pair's ground_truth.json): print the answer's RTE (m) and RRE (deg) "
+                    "against it and whether they are within the success bounds (RTE < 2 m, "
+                    "RRE < 5 deg; outside them: exit status 3).")
+flags.DEFINE_string("init", None, "An initial guess of the source -> target transform (the "
+                    "formats of --gt): RANSAC then uses only the putative matches whose target "
+                    "keypoint lies within --init_radius of the source keypoint mapped by it "
+                    "(ICP starts from RANSAC's estimate on them); the trust rule judges the "
+                    "result as without it.")
+flags.DEFINE_float("init_radius", INIT_RADIUS, "With --init: the radius, metres, within which a "
+                   "putative match must agree with the guess.")
+flags.DEFINE_string("save_aligned", None, "Write the source cloud as read (all its points) "
+                    "mapped by the answer's transform into the target's frame, by extension: "
+                    f"{', '.join(WRITE_EXTENSIONS)} (.ply/.npy/text float64; .pcd/.bin "
+                    "float32, .bin as 3 columns).")
 flags.DEFINE_string("save_features", None, "Write each cloud's keypoints and descriptors to this "
                     "folder as float32 .bin rows 'x y z f_1 .. f_d'.")
 flags.DEFINE_bool("icp", False, "Answer with the point-to-plane ICP of the dense clouds from "
@@ -108,6 +144,18 @@ def main(argv):
         raise UserError("pass --src and --tgt (point cloud files), or --demo")
     if FLAGS.save_pair and not FLAGS.demo:
         raise UserError("--save_pair writes the demo pair: pass it with --demo")
+    if FLAGS.gt and FLAGS.demo:
+        raise UserError("--demo has its own ground truth: do not pass --gt with it")
+    if FLAGS["init_radius"].present and not FLAGS.init:
+        raise UserError("--init_radius applies to an initial guess: pass --init FILE with it")
+    if not FLAGS.init_radius > 0:
+        raise UserError(f"--init_radius must be > 0 metres, got {FLAGS.init_radius}")
+    if FLAGS.save_aligned and Path(FLAGS.save_aligned).suffix.lower() not in WRITE_EXTENSIONS:
+        raise UserError(f"--save_aligned {FLAGS.save_aligned}: unknown point cloud extension "
+                        f"'{Path(FLAGS.save_aligned).suffix or '(none)'}'; supported: "
+                        f"{', '.join(WRITE_EXTENSIONS)}")
+    T_gt = read_transform(FLAGS.gt) if FLAGS.gt else None
+    T_init = read_transform(FLAGS.init) if FLAGS.init else None
     preparation = preparation_from_flags()
     preparation_tgt = preparation_from_flags("gravity_tgt")
 
@@ -117,7 +165,6 @@ def main(argv):
     rcfg = ransac_config(FLAGS.ransac_threshold, FLAGS.ransac_max_iterations)
     t_load = time.perf_counter() - t0
 
-    T_gt = None
     if FLAGS.demo:
         # lazy: the simulator (world building, Open3D ray casting) is imported only for --demo
         from featnet_jax.sim import demo
@@ -137,20 +184,27 @@ def main(argv):
 
     result = register(src, tgt, variables, config, rcfg, seed=FLAGS.seed, icp=FLAGS.icp,
                       icp_distance=FLAGS.icp_distance, preparation=preparation,
-                      preparation_tgt=preparation_tgt)
+                      preparation_tgt=preparation_tgt, init=T_init,
+                      init_radius=FLAGS.init_radius)
     res = result.to_dict()
     res["weights"] = weights_name
     res["timing_s"]["load_weights"] = t_load
     res["timing_s"].update(t_pair)
     res["src"], res["tgt"] = src_name, tgt_name
     res["compilation"] = {k: c.to_dict() for k, c in result.compilation.items()}
-    if T_gt is not None:
+    if "init" in res:
+        res["init"]["file"] = FLAGS.init
+    if T_gt is not None:       # the demo's own ground truth, or --gt FILE
         res["ground_truth"] = T_gt.tolist()
+        if FLAGS.gt:
+            res["ground_truth_file"] = FLAGS.gt
         res["rte_m"] = rte(result.transform, T_gt)
         res["rre_deg"] = rre_deg(result.transform, T_gt)
-        if res["success"] and not is_success(res["rte_m"], res["rre_deg"]):
+        res["within_success_bounds"] = is_success(res["rte_m"], res["rre_deg"])
+        if res["success"] and not res["within_success_bounds"]:
+            pair = "the demo pair" if FLAGS.demo else f"the pair (against --gt {FLAGS.gt})"
             res["success"] = False
-            res["failure_reason"] = (f"the demo pair was registered wrongly (RTE "
+            res["failure_reason"] = (f"{pair} was registered wrongly (RTE "
                                      f"{res['rte_m']:.2f} m, RRE {res['rre_deg']:.2f} deg; "
                                      f"weights: {res['weights']})")
 
@@ -173,7 +227,18 @@ def main(argv):
                           FLAGS.viz, m.src, m.tgt, m.inliers, title=f"{Path(src_name).name} -> "
                           f"{Path(tgt_name).name}: {res['num_inliers']} inliers")
         print(f"picture written: {FLAGS.viz}")
+    if FLAGS.save_aligned:
+        T = np.asarray(result.transform, np.float64)
+        write_point_cloud(FLAGS.save_aligned, np.asarray(src, np.float64) @ T[:3, :3].T + T[:3, 3])
+        res["aligned_file"] = FLAGS.save_aligned
+        print(f"aligned source written: {FLAGS.save_aligned} ({len(src)} points, target frame)")
+    transform_files = [f for f in (FLAGS.transform_out,
+                                   FLAGS.output and transform_file_of(FLAGS.output)) if f]
+    for path in dict.fromkeys(transform_files):
+        _write_transform(path, result.transform)
+        print(f"transform written: {path}")
     if FLAGS.output:
+        res["transform_file"] = transform_file_of(FLAGS.output)
         Path(FLAGS.output).parent.mkdir(parents=True, exist_ok=True)
         with open(FLAGS.output, "w") as fh:
             json.dump(json_safe(res), fh, indent=2)
@@ -182,6 +247,20 @@ def main(argv):
         print(f"registration failed: {res['failure_reason']}", file=sys.stderr)
         sys.exit(REGISTRATION_FAILED_STATUS)
     return 0
+
+
+def transform_file_of(output: str) -> str:
+    """The plain-text transform written beside ``--output``: ``result.json`` ->
+    ``result_transform.txt`` (same folder)."""
+    p = Path(output)
+    return str(p.with_name(f"{p.stem}_transform.txt"))
+
+
+def _write_transform(path: str, T) -> None:
+    """``T (4, 4)`` as 4 rows of 4 numbers, full float64 precision (``numpy.loadtxt`` gives it
+    back exactly; ``--gt`` / ``--init`` read it)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, np.asarray(T, np.float64), fmt="%.17g")
 
 
 def _save_pair(folder: Path, src, tgt, T_gt) -> None:
@@ -216,6 +295,10 @@ def _print_summary(res, result, preparation) -> None:
     print(f"  source: {res['keypoints_src']} keypoints ({_stage_time(result, 'features_src')}); "
           f"target: {res['keypoints_tgt']} keypoints ({_stage_time(result, 'features_tgt')})")
     print(f"  putative matches (nearest descriptor): {res['putative_matches']}")
+    if "init" in res:
+        g = res["init"]
+        print(f"    initial guess {g['file']}: {g['matches_kept']} of {g['matches_total']} "
+              f"matches within {g['radius_m']:g} m of it kept for RANSAC")
     print(f"  RANSAC: {res['num_inliers']} inliers ({res['inlier_ratio']:.1%}), "
           f"{res['ransac_iterations']} iterations"
           f"{' (the cap)' if res['ransac_hit_cap'] else ''} ({t['ransac']:.2f} s, threshold "

@@ -183,11 +183,24 @@ def trust_evidence(num_inliers: int, num_matches: int, null_inliers: int, verifi
     ICP's answer (``"icp"``: the matches ICP's transform explains) from a
     :class:`featnet_jax.verification.Verification`."""
     v = verification
-    n = v.icp_inliers if answer == "icp" else num_inliers
-    return TrustEvidence(answer, int(n), int(num_matches), int(null_inliers),
-                         int(v.second_inliers), float(v.inlier_spread),
-                         float(v.keypoint_spread), float(v.fitness_ransac),
-                         float(v.fitness_icp), float(v.icp_shift_m), float(v.icp_shift_deg))
+    return _evidence(answer, num_inliers, v.icp_inliers, num_matches, null_inliers,
+                     v.second_inliers, v.inlier_spread, v.keypoint_spread, v.fitness_ransac,
+                     v.fitness_icp, v.icp_shift_m, v.icp_shift_deg)
+
+
+def _evidence(answer, num_inliers, icp_inliers, num_matches, null_inliers, second_inliers,
+              inlier_spread, keypoint_spread, fitness_ransac, fitness_icp, icp_shift_m,
+              icp_shift_deg) -> TrustEvidence:
+    """The one place an answer's evidence is assembled. ICP's answer is judged as ICP's own
+    fixed point: its keypoint support (``icp_inliers``), no move and no fitness gain (how far
+    ICP moved RANSAC's estimate says that RANSAC's answer was off, not that ICP's is)."""
+    if answer == "icp":
+        num_inliers, fitness_ransac, icp_shift_m, icp_shift_deg = (
+            icp_inliers, fitness_icp, 0.0, 0.0)
+    return TrustEvidence(answer, int(num_inliers), int(num_matches), int(null_inliers),
+                         int(second_inliers), float(inlier_spread), float(keypoint_spread),
+                         float(fitness_ransac), float(fitness_icp), float(icp_shift_m),
+                         float(icp_shift_deg))
 
 
 def evidence_of_record(record: dict, mode: str = "ransac") -> TrustEvidence:
@@ -195,33 +208,37 @@ def evidence_of_record(record: dict, mode: str = "ransac") -> TrustEvidence:
     answer of ``register`` (``mode="ransac"``) or of ``register --icp`` (``"icp"``)."""
     r = record
     answer = icp_answer(r["fitness_ransac"], r["fitness_icp"]) if mode == "icp" else "ransac"
-    n = r["icp_inliers"] if answer == "icp" else r["num_inliers"]
-    return TrustEvidence(answer, n, r["num_matches"], r["null_inliers"], r["second_inliers"],
-                         r["inlier_spread"], r["keypoint_spread"], r["fitness_ransac"],
-                         r["fitness_icp"],
-                         r["icp_shift_m"], r["icp_shift_deg"])
+    return _evidence(answer, r["num_inliers"], r["icp_inliers"], r["num_matches"],
+                     r["null_inliers"], r["second_inliers"], r["inlier_spread"],
+                     r["keypoint_spread"], r["fitness_ransac"], r["fitness_icp"],
+                     r["icp_shift_m"], r["icp_shift_deg"])
 
 
 #: The trust rule: every bound must hold (``name: threshold``; the direction per
-#: :data:`TRUST_STATISTICS`). Placeholder until calibrated.
-TRUST_RULE: dict[str, float] = {"inlier_excess": 16}
+#: :data:`TRUST_STATISTICS`). Fitted by ``benchmarks/trust_calibration.py analyse`` on the
+#: seed-2 per-sensor cells (the statistics chosen by two-fold cross-validation there, the
+#: thresholds rounded); its figures on the seed-3 cells: docs/failure_calibration.md.
+#: ``inlier_excess >= 16`` is the count-only rule of issue 18, kept as the guard against
+#: clouds of other places; the others catch aliasing.
+TRUST_RULE: dict[str, float] = {"inlier_excess": 16, "mode_ratio": 0.50, "spread_share": 0.49,
+                                "icp_shift_m": 0.82}
 
 
 def trust_failure(evidence: TrustEvidence, rule: dict[str, float] | None = None) -> str | None:
-    """Why ``evidence`` fails ``rule`` (default :data:`TRUST_RULE`), as one line for the user
-    naming the first bound that fails, or None when every bound holds."""
+    """Why ``evidence`` is not trusted under ``rule`` (default :data:`TRUST_RULE`), as one line
+    for the user naming the first bound that fails, or None when every bound holds."""
     rule = TRUST_RULE if rule is None else rule
     for name, t in rule.items():
         v = evidence.statistic(name)
         if (v >= t) if TRUST_STATISTICS[name] > 0 else (v <= t):
             continue
-        return _why(evidence, name, v, t)
+        return _why(evidence, name, f"the calibrated rule needs {name} "
+                    f"{'>=' if TRUST_STATISTICS[name] > 0 else '<='} {t:.3g}, here {v:.3g}")
     return None
 
 
-def _why(e: TrustEvidence, name: str, v: float, t: float) -> str:
-    bound = f"the calibrated rule needs {name} {'>=' if TRUST_STATISTICS[name] > 0 else '<='} " \
-            f"{t:g}, here {v:.3g}"
+def _why(e: TrustEvidence, name: str, bound: str) -> str:
+    """The user's line for a failed check of ``name`` (``bound``: what the rule needed)."""
     if name == "inlier_excess":
         return (f"registration not trusted: {e.num_inliers} inliers among {e.num_matches} "
                 f"matches against {e.null_inliers} by chance (the matches randomly re-paired); "
@@ -231,8 +248,9 @@ def _why(e: TrustEvidence, name: str, v: float, t: float) -> str:
                 f"{e.second_inliers} inliers against the best's {e.num_inliers} ({bound}): "
                 "repeated structure (columns, racks, bays, facades) makes the answer ambiguous")
     if name in ("inlier_spread", "spread_share"):
-        return (f"registration not trusted: the inliers lie along one line ({bound} m): one row "
-                "of a repeated structure, not the whole scene")
+        return (f"registration not trusted: the inliers lie along one line (spread "
+                f"{e.inlier_spread:.1f} m of the keypoints' {e.keypoint_spread:.1f} m; {bound}): "
+                "one row of a repeated structure, not the whole scene")
     if name in ("icp_shift_m", "icp_shift_deg", "fitness_gain"):
         return (f"registration not trusted: ICP on the dense clouds moved the estimate by "
                 f"{e.icp_shift_m:.2f} m, {e.icp_shift_deg:.1f} deg, dense fitness "

@@ -25,6 +25,10 @@ points). A file whose coordinates are float32 values so large that float32 steps
 :data:`FLOAT32_STEP_WARNING` (e.g. ``.bin`` at UTM coordinates: 0.5 m at 5e6 m) gets a
 :class:`PointCloudWarning` saying how coarse its points already are.
 Every problem raises :class:`featnet_jax.errors.PointCloudError` naming the file and the problem.
+
+:func:`write_point_cloud` writes ``(N, 3)`` points by extension (:data:`WRITE_EXTENSIONS`);
+:func:`read_transform` reads a rigid 4x4 transform from a text matrix or JSON file
+(``register --gt`` / ``--init``), its problems a :class:`featnet_jax.errors.UserError`.
 """
 from __future__ import annotations
 
@@ -38,7 +42,7 @@ import numpy as np
 
 from featnet_jax import legacy_vtk
 from featnet_jax.bin_columns import BIN_COLUMNS, FLOAT32_BYTES, infer_columns
-from featnet_jax.errors import PointCloudError
+from featnet_jax.errors import PointCloudError, UserError
 from featnet_jax.features import Features, valid_rows
 
 TEXT_EXTENSIONS = (".csv", ".txt", ".xyz")
@@ -374,6 +378,140 @@ def write_bin(path: str | os.PathLike, array: np.ndarray) -> None:
     tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")   # per process: parallel writers
     np.ascontiguousarray(array, dtype="<f4").tofile(tmp)
     os.replace(tmp, path)
+
+
+#: Extensions :func:`write_point_cloud` writes (``.pcd`` and ``.bin`` in float32, the others
+#: in full float64 precision).
+WRITE_EXTENSIONS = (".ply", ".pcd", ".npy", ".bin") + TEXT_EXTENSIONS
+
+
+def write_point_cloud(path: str | os.PathLike, points: np.ndarray) -> None:
+    """Write ``points (N, 3)`` metres as a point cloud file, by extension (parents created):
+    ``.ply`` (Open3D, float64), ``.pcd`` (Open3D, float32: what its and PCL's readers read),
+    ``.npy`` (float64), ``.bin`` (float32 ``x y z`` rows: :func:`write_bin`; read back with
+    ``cols=3``), ``.csv`` (header ``x,y,z``), ``.txt`` / ``.xyz`` (``x y z`` rows; text in
+    full float64 precision). A float32 format whose steps at these coordinates exceed
+    :data:`FLOAT32_STEP_WARNING` gets a :class:`PointCloudWarning`.
+
+    Raises:
+      PointCloudError: an extension not in :data:`WRITE_EXTENSIONS`, or ``points`` not (N, 3).
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in WRITE_EXTENSIONS:
+        raise PointCloudError(f"{path}: cannot write a point cloud with extension "
+                              f"'{ext or '(none)'}'; supported: {', '.join(WRITE_EXTENSIONS)}")
+    points = np.asarray(points, np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise PointCloudError(f"{path}: expected (N, 3) points to write, got shape "
+                              f"{points.shape}")
+    if ext in (".pcd", ".bin"):
+        step = float32_step(points.astype(np.float32))[0]
+        if step > FLOAT32_STEP_WARNING:
+            warnings.warn(f"{path}: {ext} stores float32, whose steps at these coordinates are "
+                          f"{step:.3g} m: write .ply or .npy to keep float64", PointCloudWarning,
+                          stacklevel=2)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if ext == ".bin":
+        write_bin(path, points)
+    elif ext == ".npy":
+        np.save(path, points)
+    elif ext in TEXT_EXTENSIONS:
+        csv = ext == ".csv"
+        np.savetxt(path, points, fmt="%.17g", delimiter="," if csv else " ",
+                   header="x,y,z" if csv else "", comments="")
+    else:
+        import open3d as o3d  # imported lazily: only .ply/.pcd need it
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        if not o3d.io.write_point_cloud(str(path), pc):
+            raise PointCloudError(f"{path}: Open3D could not write it")
+
+
+#: What :func:`read_transform` accepts, for its messages.
+TRANSFORM_FORMATS = ("a 4x4 matrix (4 rows of 4 numbers), 3 rows of 4 (the last row 0 0 0 1 "
+                     "implied), one line of 12 or 16 numbers, or a JSON object with a "
+                     "\"transform\" key")
+#: Largest |R^T R - I| entry (and |det R - 1|) of a rotation read from a file: a matrix written
+#: with 5 decimals passes, a scaled or sheared one does not.
+ROTATION_TOLERANCE = 1e-3
+
+
+def read_transform(path: str | os.PathLike) -> np.ndarray:
+    """A rigid transform from a file, ``(4, 4)`` float64: a plain text matrix (whitespace or
+    comma separated, ``#`` comments; 4 rows of 4 numbers, 3 rows of 4, or one line of 12 or 16
+    numbers, row-major: a KITTI pose line) or JSON (an object with a ``"transform"`` key, as
+    ``register --output`` and ``register --save_pair``'s ``ground_truth.json`` write, or a bare
+    nested list).
+
+    Raises:
+      UserError: a one-line message naming the file and the problem (missing, unparsable, the
+        wrong number of numbers, non-finite values, a last row other than ``0 0 0 1``, a
+        rotation part that is not a rotation within :data:`ROTATION_TOLERANCE`).
+    """
+    name = os.fspath(path)
+    if not os.path.isfile(name):
+        raise UserError(f"{name}: no such transform file" if not os.path.exists(name)
+                        else f"{name}: is a directory, not a transform file")
+    try:
+        text = Path(name).read_text()
+    except UnicodeDecodeError:
+        raise UserError(f"{name}: not a text file (expected {TRANSFORM_FORMATS})") from None
+    except OSError as e:
+        raise UserError(f"{name}: cannot be read ({e.strerror})") from None
+    if text.lstrip().startswith(("{", "[")):
+        import json
+        try:
+            data = json.loads(text)
+        except ValueError as e:
+            raise UserError(f"{name}: not valid JSON ({e})") from None
+        if isinstance(data, dict):
+            if "transform" not in data:
+                raise UserError(f"{name}: the JSON object has no \"transform\" key (keys: "
+                                f"{', '.join(map(str, data)) or 'none'})")
+            data = data["transform"]
+        try:
+            M = np.asarray(data, np.float64)
+        except (TypeError, ValueError):
+            raise UserError(f"{name}: the transform is not a matrix of numbers (expected "
+                            f"{TRANSFORM_FORMATS})") from None
+        if M.ndim == 1:
+            M = M.reshape(1, -1)
+    else:
+        lines = [ln.split("#", 1)[0].replace(",", " ").split() for ln in text.splitlines()]
+        lines = [ln for ln in lines if ln]
+        try:
+            values = [[float(v) for v in ln] for ln in lines]
+        except ValueError as e:
+            raise UserError(f"{name}: cannot parse the numbers ({e}; expected "
+                            f"{TRANSFORM_FORMATS})") from None
+        widths = {len(v) for v in values}
+        if not values:
+            raise UserError(f"{name}: no numbers in it (expected {TRANSFORM_FORMATS})")
+        if len(widths) != 1:
+            raise UserError(f"{name}: rows of {sorted(widths)} numbers (expected "
+                            f"{TRANSFORM_FORMATS})")
+        M = np.asarray(values, np.float64)
+    if M.ndim != 2:
+        raise UserError(f"{name}: not a matrix of numbers (expected {TRANSFORM_FORMATS})")
+    if M.shape[0] == 1 and M.shape[1] in (12, 16):
+        M = M.reshape(-1, 4)
+    if M.shape not in ((3, 4), (4, 4)):
+        raise UserError(f"{name}: {M.shape[0]} row(s) of {M.shape[1]} numbers (expected "
+                        f"{TRANSFORM_FORMATS})")
+    if not np.isfinite(M).all():
+        raise UserError(f"{name}: the transform has NaN or Inf entries")
+    if M.shape == (4, 4) and not np.allclose(M[3], [0, 0, 0, 1], rtol=0, atol=1e-9):
+        raise UserError(f"{name}: the last row is {' '.join(f'{v:g}' for v in M[3])}, not "
+                        "0 0 0 1: not a rigid transform")
+    R = M[:3, :3]
+    off = float(np.abs(R.T @ R - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if off > ROTATION_TOLERANCE or abs(det - 1.0) > ROTATION_TOLERANCE:
+        raise UserError(f"{name}: the upper-left 3x3 block is not a rotation (|R^T R - I| up to "
+                        f"{off:.3g}, det {det:.4g}): not a rigid transform")
+    T = np.eye(4)
+    T[:3] = M[:3]
+    return T
 
 
 def load_cloud(path: str | os.PathLike, cols: int | None = None, min_points: int = 1

@@ -12,7 +12,8 @@ The stages, each its own small function (paper Sec. 5.3; REFERENCE.md "Inference
 3. :func:`estimate`: nearest-descriptor matching and RANSAC
    (:func:`featnet_jax.registration.register_features`), the chance consensus
    (:func:`featnet_jax.registration.registration_null`) and :func:`registration_failure` (too
-   few keypoints, no model);
+   few keypoints, no model); with an initial guess (``register(init=...)``) only the matches
+   that agree with it (:func:`init_mask`);
 4. :func:`featnet_jax.verification.verify`: the checks that see aliasing (the best distinct
    RANSAC mode, the inliers' spread, a short ICP of the dense clouds from RANSAC's estimate);
 5. :func:`decide`: the answer (RANSAC's transform, or with ``icp`` the better-fitting of
@@ -42,8 +43,13 @@ from featnet_jax.features import Features, to_numpy
 from featnet_jax.inference import detect, detect_and_describe
 from featnet_jax.preparation import Preparation, PreparedCloud, from_local, prepare, to_local
 from featnet_jax.refinement import ICP_MAX_DISTANCE, IcpOutcome, IcpResult, icp_refine
-from featnet_jax.registration import RegistrationResult, register_features, registration_null
+from featnet_jax.registration import (RegistrationResult, match_descriptors, register_features,
+                                      registration_null)
 from featnet_jax.verification import FITNESS_DISTANCE, Verification, verify
+
+#: Default ``init_radius`` of :func:`register`, metres: a putative match is kept when its target
+#: keypoint lies this close to the source keypoint mapped by the initial guess.
+INIT_RADIUS = 5.0
 
 
 class Matches(NamedTuple):
@@ -60,6 +66,28 @@ class Matches(NamedTuple):
     inliers: np.ndarray
 
 
+class InitialGuess(NamedTuple):
+    """The initial guess of a registration (:func:`register`'s ``init``) and what it kept.
+
+    Attributes:
+      transform: (4, 4) float64, the guess, source -> target in the caller's frames.
+      radius: metres; putative matches whose target keypoint lies farther than this from the
+        source keypoint mapped by the guess were dropped before RANSAC.
+      kept: putative matches kept.
+      total: putative matches before the guess (the valid source keypoints).
+    """
+
+    transform: np.ndarray
+    radius: float
+    kept: int
+    total: int
+
+    def note(self) -> str:
+        """``"12 of 64 putative matches within 5 m of the initial guess"``."""
+        return (f"{self.kept} of {self.total} putative matches within {self.radius:g} m of the "
+                "initial guess")
+
+
 @dataclasses.dataclass(frozen=True)
 class PairRegistration:
     """The result of :func:`register`: the source -> target transform and how it was found.
@@ -70,7 +98,7 @@ class PairRegistration:
       success: a usable model (``failure`` is None).
       failure: why registration failed or is not trusted (too few keypoints, no RANSAC model,
         the calibrated rule of :mod:`featnet_jax.acceptance`), or None.
-      num_matches: putative matches (valid source keypoints).
+      num_matches: putative matches (valid source keypoints; with ``init`` those it kept).
       num_inliers: RANSAC inliers among them.
       iterations: adaptive RANSAC iteration count.
       null_inliers: the pair's chance consensus (RANSAC on the matches randomly re-paired,
@@ -94,6 +122,7 @@ class PairRegistration:
       compilation: what XLA did during ``features_src`` and ``features_tgt``
         (:class:`featnet_jax.compilation_cache.Compilation`: programs compiled or read from the
         persistent cache, seconds; ``.status`` ``"compiled"`` / ``"cache"`` / ``"none"``).
+      init: the :class:`InitialGuess` when one was given, else None.
     """
 
     transform: np.ndarray
@@ -119,6 +148,7 @@ class PairRegistration:
     compilation: dict[str, Compilation] = dataclasses.field(default_factory=dict)
     verification: Verification | None = None
     trust: TrustEvidence | None = None
+    init: InitialGuess | None = None
 
     @property
     def points_src(self) -> np.ndarray:
@@ -162,7 +192,8 @@ class PairRegistration:
         without), ``config`` (the settings; ``target_preparation`` when the target's
         differ), ``ransac`` (its transform), with ICP also ``ransac``'s
         ``fitness`` / ``inlier_rmse`` and ``icp`` (``transform``, ``fitness``,
-        ``inlier_rmse``, ``kept``, ``reason``), then ``timing_s``."""
+        ``inlier_rmse``, ``kept``, ``reason``), with ``init`` also ``init`` (``transform``,
+        ``radius_m``, ``matches_kept``, ``matches_total``), then ``timing_s``."""
         ev = self.evidence
         out: dict[str, Any] = {
             "success": self.success, "failure_reason": self.failure,
@@ -183,6 +214,10 @@ class PairRegistration:
                        **dataclasses.asdict(self.preparation)},
             "ransac": {"transform": np.asarray(self.transform_ransac).tolist()},
         }
+        if self.init is not None:
+            out["init"] = {"transform": np.asarray(self.init.transform).tolist(),
+                           "radius_m": self.init.radius, "matches_kept": self.init.kept,
+                           "matches_total": self.init.total}
         if self.preparation_tgt not in (None, self.preparation):
             out["config"]["target_preparation"] = dataclasses.asdict(self.preparation_tgt)
         if self.icp is not None:
@@ -235,6 +270,21 @@ def matched_keypoints(f_src: Features, f_tgt: Features, result: RegistrationResu
     b = f_tgt.keypoints[np.asarray(result.tgt_idx)[m]]
     resid = np.linalg.norm(a @ transform[:3, :3].T + transform[:3, 3] - b, axis=1)
     return Matches(a, b, resid < threshold)
+
+
+def init_mask(f_src: Features, f_tgt: Features, T_init: np.ndarray, radius: float
+              ) -> np.ndarray:
+    """Which valid source keypoints' putative matches agree with an initial guess ``T_init``
+    (4, 4), source -> target in the features' (local) frames: the nearest-descriptor target
+    keypoint (as :func:`featnet_jax.registration.register_features` matches) lies within
+    ``radius`` metres of the source keypoint mapped by ``T_init``. Returns ``(M_src,)`` bool,
+    False on padding rows: ``f_src._replace(mask=...)`` restricts RANSAC to them."""
+    tgt_idx, _ = match_descriptors(f_src.descriptors, f_tgt.descriptors, f_tgt.mask)
+    T = np.asarray(T_init, np.float64)
+    a = np.asarray(f_src.keypoints, np.float64) @ T[:3, :3].T + T[:3, 3]
+    b = np.asarray(f_tgt.keypoints, np.float64)[np.asarray(tgt_idx)]
+    near = np.linalg.norm(a - b, axis=1) < radius
+    return np.asarray(f_src.mask, bool) & near & bool(np.any(f_tgt.mask))
 
 
 def registration_failure(f_src: Features, f_tgt: Features, result: RegistrationResult,
@@ -290,7 +340,8 @@ def decide(verification: Verification, num_inliers: int, num_matches: int, null_
 def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetConfig,
              ransac_config: RansacConfig = RansacConfig(), seed: int = 0, icp: bool = False,
              icp_distance: float = ICP_MAX_DISTANCE, preparation: Preparation = Preparation(),
-             preparation_tgt: Preparation | None = None) -> PairRegistration:
+             preparation_tgt: Preparation | None = None, init: np.ndarray | None = None,
+             init_radius: float = INIT_RADIUS) -> PairRegistration:
     """Register ``src`` into ``tgt``'s frame with 3DFeat-Net keypoints, descriptors and RANSAC.
 
     Args:
@@ -310,10 +361,24 @@ def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetCo
         its own, and the transform composed back into the caller's frames,
         ``T = A_tgt^-1 . T_levelled . A_src`` (:func:`~featnet_jax.preparation.from_local`).
       preparation_tgt: the target's, when it differs (e.g. its own ``gravity``); None: the same.
+      init: (4, 4) an initial guess of the source -> target transform in the caller's frames,
+        or None. With one, RANSAC (and the chance consensus and checks after it) sees only the
+        putative matches whose target keypoint lies within ``init_radius`` metres of the
+        source keypoint mapped by the guess (:func:`init_mask`, in the local frames:
+        :func:`~featnet_jax.preparation.to_local`); ICP then starts from RANSAC's estimate on
+        them, and the trust rule judges the result as without a guess. A guess that keeps
+        fewer than 3 matches gives "RANSAC found no model".
+      init_radius: metres (default :data:`INIT_RADIUS` 5 m), > 0.
     Returns:
       :class:`PairRegistration` (transform in the caller's frames, float64); a failure or an
       untrusted result is reported in it (``success`` False, ``failure``), not raised.
     """
+    if init is not None:
+        init = np.array(init, np.float64)
+        if init.shape != (4, 4) or not np.isfinite(init).all():
+            raise ValueError(f"init: expected a finite (4, 4) transform, got shape {init.shape}")
+        if not init_radius > 0:
+            raise ValueError(f"init_radius: expected > 0 metres, got {init_radius}")
     timing = {}
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
@@ -328,18 +393,24 @@ def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetCo
         f_tgt = extract_features(variables, p_tgt.points, config)
     t3 = time.perf_counter()
     timing["prepare"], timing["features_src"], timing["features_tgt"] = t1 - t0, t2 - t1, t3 - t2
+    frames = (p_src.origin, p_tgt.origin, p_src.rotation, p_tgt.rotation)
+    f_match, guess = f_src, None          # f_match: the source keypoints RANSAC may match
+    if init is not None:
+        keep = init_mask(f_src, f_tgt, to_local(init, *frames), init_radius)
+        guess = InitialGuess(init, float(init_radius), int(keep.sum()), int(f_src.num_valid))
+        f_match = f_src._replace(mask=keep, num_valid=np.asarray(guess.kept, np.int32))
     key = jax.random.PRNGKey(seed)
-    res = estimate(f_src, f_tgt, ransac_config, key)
+    res = estimate(f_match, f_tgt, ransac_config, key)
     t_null = time.perf_counter()
     timing["ransac"] = t_null - t3
-    null = int(registration_null(f_src, f_tgt, res, key, ransac_config))
+    null = int(registration_null(f_match, f_tgt, res, key, ransac_config))
     timing["null"] = time.perf_counter() - t_null
     T_ransac = np.asarray(res.transform, np.float64)
     failure = registration_failure(f_src, f_tgt, res, null, ransac_config.max_iterations,
                                    check=False)
     T_local, outcome, verification, trust = T_ransac, None, None, None
     if failure is None:
-        verification = verify(f_src, f_tgt, np.asarray(res.tgt_idx), T_ransac, p_src.points,
+        verification = verify(f_match, f_tgt, np.asarray(res.tgt_idx), T_ransac, p_src.points,
                               p_tgt.points, key, ransac_config)
         timing.update(verification.timing_s)
         T_local, outcome, trust = decide(verification, int(res.num_inliers),
@@ -349,8 +420,9 @@ def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetCo
             T_local = icp_refine(p_src.points, p_tgt.points, T_local, icp_distance).transform
             timing["icp"] = time.perf_counter() - t4
         failure = trust_failure(trust)
-    matches = matched_keypoints(f_src, f_tgt, res, T_local, ransac_config.threshold)
-    frames = (p_src.origin, p_tgt.origin, p_src.rotation, p_tgt.rotation)
+    if failure is not None and guess is not None:
+        failure = f"{failure} ({guess.note()})"
+    matches = matched_keypoints(f_match, f_tgt, res, T_local, ransac_config.threshold)
     return PairRegistration(
         transform=from_local(T_local, *frames),
         success=failure is None, failure=failure, num_matches=int(res.num_matches),
@@ -360,7 +432,7 @@ def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetCo
         seed=seed, transform_ransac=from_local(T_ransac, *frames), icp=outcome,
         preparation_tgt=preparation_tgt,
         compilation={"features_src": c_src, "features_tgt": c_tgt},
-        verification=verification, trust=trust)
+        verification=verification, trust=trust, init=guess)
 
 
 def point_attention(variables: Any, points: np.ndarray, config: FeatNetConfig) -> np.ndarray:

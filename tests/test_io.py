@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from featnet_jax.errors import PointCloudError, UserError
-from featnet_jax.io import PointCloudWarning, clean_points, read_point_cloud, write_bin
+from featnet_jax.io import (WRITE_EXTENSIONS, PointCloudWarning, clean_points,
+                            read_point_cloud, read_transform, write_bin,
+                            write_point_cloud)
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "3dfeatnet_example"
 
@@ -560,3 +562,79 @@ def test_las_errors(tmp_path, monkeypatch):
     with pytest.raises(PointCloudError, match=r"a\.las: reading LAS/LAZ needs the optional "
                                               r"package laspy.*featnet-jax\[las\]"):
         read_point_cloud(tmp_path / "a.las")
+
+
+def _rigid() -> np.ndarray:
+    T = np.eye(4)
+    c, s = np.cos(0.3), np.sin(0.3)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:3, 3] = [1e5 + 0.125, -2.5, 3.0]
+    return T
+
+
+def test_read_transform_formats(tmp_path):
+    """4 rows, 3 rows, one line of 16 or 12 numbers (a KITTI pose line), commas, comments,
+    JSON with a "transform" key or a bare list: all the same float64 transform, exactly."""
+    import json
+
+    T = _rigid()
+    num = lambda row: " ".join(repr(float(v)) for v in row)
+    files = {"four.txt": "\n".join(num(r) for r in T),
+             "three.txt": "# pose\n" + "\n".join(num(r) for r in T[:3]),
+             "line16.txt": num(T.ravel()), "line12.txt": num(T[:3].ravel()) + "\n",
+             "commas.csv": "\n".join(",".join(repr(float(v)) for v in r) for r in T),
+             "gt.json": json.dumps({"transform": T.tolist(), "maps": "src into tgt"}),
+             "bare.json": json.dumps(T[:3].tolist())}
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+        M = read_transform(tmp_path / name)
+        assert M.dtype == np.float64 and M.shape == (4, 4), name
+        np.testing.assert_array_equal(M, T, err_msg=name)
+    np.savetxt(tmp_path / "saved.txt", T, fmt="%.17g")         # what register writes
+    np.testing.assert_array_equal(read_transform(tmp_path / "saved.txt"), T)
+
+
+@pytest.mark.parametrize("text, problem", [
+    ("1 2 3\n4 5 6", "2 row(s) of 3 numbers (expected a 4x4 matrix"),
+    ("", "no numbers in it"),
+    ("1 0 0 0\n0 1 0", "rows of [3, 4] numbers"),
+    ("a b c d", "cannot parse the numbers"),
+    ("2 0 0 0\n0 1 0 0\n0 0 1 0", "the upper-left 3x3 block is not a rotation"),
+    ("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 1 1", "the last row is 0 0 1 1, not 0 0 0 1"),
+    ("1 0 0 nan\n0 1 0 0\n0 0 1 0", "NaN or Inf"),
+    ('{"pose": 1}', 'the JSON object has no "transform" key (keys: pose)'),
+    ('{"transform": [[1, 2], [3]]}', "the transform is not a matrix of numbers"),
+    ("{oops", "not valid JSON"),
+])
+def test_read_transform_errors(tmp_path, text, problem):
+    path = tmp_path / "T.txt"
+    path.write_text(text)
+    with pytest.raises(UserError) as e:
+        read_transform(path)
+    msg = str(e.value)
+    assert msg.startswith(f"{path}: ") and problem in msg and "\n" not in msg, msg
+    with pytest.raises(UserError, match="nope.txt: no such transform file"):
+        read_transform(tmp_path / "nope.txt")
+
+
+@pytest.mark.parametrize("ext", WRITE_EXTENSIONS)
+def test_write_point_cloud_round_trips(tmp_path, ext):
+    """Every extension written reads back (float64 formats exactly, float32 ones to float32)."""
+    pts = np.random.default_rng(0).uniform(-20, 20, (50, 3)) + [1000.0, 0.0, 0.0]
+    path = tmp_path / f"out{ext}"
+    write_point_cloud(path, pts)
+    back = read_point_cloud(path, cols=3).points
+    if ext in (".pcd", ".bin"):
+        np.testing.assert_array_equal(back, pts.astype(np.float32))
+    else:
+        np.testing.assert_array_equal(back, pts)
+
+
+def test_write_point_cloud_errors(tmp_path, recwarn):
+    with pytest.raises(PointCloudError, match=r"out\.las: cannot write a point cloud with "
+                                              r"extension '\.las'; supported: \.ply"):
+        write_point_cloud(tmp_path / "out.las", np.zeros((3, 3)))
+    with pytest.raises(PointCloudError, match=r"expected \(N, 3\) points"):
+        write_point_cloud(tmp_path / "out.npy", np.zeros((3, 4)))
+    write_point_cloud(tmp_path / "utm.pcd", np.full((3, 3), 5e6))
+    assert any("float32" in str(w.message) and "utm.pcd" in str(w.message) for w in recwarn)

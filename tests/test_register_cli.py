@@ -135,6 +135,85 @@ def test_register_failure_exit_code(checkpoint, clouds, tmp_path):
     assert not res["success"] and res["failure_reason"] in r.stderr
 
 
+def _shift(t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = t
+    return T
+
+
+def test_register_gt_init_and_outputs(checkpoint, clouds, tmp_path):
+    """For scripts, in one run: --gt (one line of 12 numbers) prints the error and writes
+    rte_m / rre_deg; --init with the true transform (JSON, as --save_pair writes) keeps every
+    match and registers; the transform text files beside --output and at --transform_out give
+    the JSON's transform back exactly; --save_aligned writes the source as read mapped by it."""
+    d, t = clouds
+    T_true = _shift(t)
+    gt, init = tmp_path / "gt.txt", tmp_path / "ground_truth.json"
+    gt.write_text(" ".join(repr(float(v)) for v in T_true[:3].ravel()) + "\n")
+    init.write_text(json.dumps({"transform": T_true.tolist()}))
+    out, t_out, aligned = tmp_path / "r.json", tmp_path / "T" / "T.txt", tmp_path / "al.ply"
+    r = run_cli("register", f"--src={d / 'src.bin'}", f"--tgt={d / 'tgt.bin'}",
+                f"--checkpoint={checkpoint}", f"--gt={gt}", f"--init={init}",
+                f"--output={out}", f"--transform_out={t_out}", f"--save_aligned={aligned}",
+                *SMALL, *AS_GIVEN)
+    assert r.returncode == 0, r.stderr
+    assert "error vs ground truth: RTE" in r.stdout and "(success: RTE < 2 m" in r.stdout
+    assert f"initial guess {init}:" in r.stdout and "kept for RANSAC" in r.stdout
+    res = json.loads(out.read_text())
+    T = np.array(res["transform"])
+    assert res["success"] and res["within_success_bounds"] and res["ground_truth_file"] == str(gt)
+    assert res["rte_m"] == rte(T, T_true) < 0.05 and res["rre_deg"] == rre_deg(T, T_true) < 1
+    g = res["init"]
+    assert g["file"] == str(init) and g["radius_m"] == 5.0 and g["transform"] == T_true.tolist()
+    assert g["matches_kept"] == g["matches_total"] == res["putative_matches"] >= 3
+    beside = tmp_path / "r_transform.txt"
+    assert res["transform_file"] == str(beside) and res["aligned_file"] == str(aligned)
+    for path in (beside, t_out):
+        assert f"transform written: {path}" in r.stdout
+        np.testing.assert_array_equal(np.loadtxt(path), T)
+        assert len(path.read_text().splitlines()) == 4
+    import open3d as o3d
+
+    src = np.fromfile(d / "src.bin", np.float32).reshape(-1, 6)[:, :3].astype(np.float64)
+    got = np.asarray(o3d.io.read_point_cloud(str(aligned)).points)
+    np.testing.assert_allclose(got, src @ T[:3, :3].T + T[:3, 3], rtol=0, atol=1e-9)
+    assert len(got) == 2048
+
+
+def test_register_far_initial_guess_fails(checkpoint, clouds, tmp_path):
+    """A guess 30 m from the truth: no putative match agrees with it, so RANSAC finds no model
+    (exit 3, one line saying so); the outputs are still written."""
+    d, t = clouds
+    far = tmp_path / "far.txt"
+    np.savetxt(far, _shift(t + np.array([30.0, 0, 0])))
+    out = tmp_path / "r.json"
+    r = run_cli("register", f"--src={d / 'src.bin'}", f"--tgt={d / 'tgt.bin'}",
+                f"--checkpoint={checkpoint}", f"--init={far}", "--init_radius=4",
+                f"--output={out}", *SMALL, *AS_GIVEN)
+    assert r.returncode == FAILED, r.stderr
+    assert r.stderr.startswith("registration failed: RANSAC found no model (0 inliers among 0 "
+                               "matches)")
+    assert "putative matches within 4 m of the initial guess)" in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    res = json.loads(out.read_text())
+    assert not res["success"] and res["init"]["matches_kept"] == 0
+    assert res["init"]["matches_total"] == res["keypoints_src"] > 0
+    np.testing.assert_array_equal(np.loadtxt(tmp_path / "r_transform.txt"), res["transform"])
+
+
+def test_register_bad_transform_file_exit_2(clouds, tmp_path):
+    """A --gt file that is not a transform: exit status 2 and one line naming the file and the
+    problem, before any weights are loaded or clouds read."""
+    d, _ = clouds
+    bad = tmp_path / "gt.txt"
+    bad.write_text("1 0 0\n0 1 0\n")
+    r = run_cli("register", f"--src={d / 'src.bin'}", f"--tgt={d / 'tgt.bin'}", f"--gt={bad}")
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr
+    assert f"{bad}: 2 row(s) of 3 numbers (expected a 4x4 matrix" in lines[0]
+
+
 ERROR_DRIVER = """
 import json, sys
 from absl import flags
@@ -165,6 +244,8 @@ def test_register_bad_input(checkpoint, clouds, tmp_path):
     np.full((500, 6), np.nan, np.float32).tofile(nan)
     empty = tmp_path / "empty.bin"
     empty.write_bytes(b"")
+    bad_json = tmp_path / "bad.json"
+    bad_json.write_text('{"pose": [1, 2, 3]}')
     cases = {
         "missing": ([f"--src={tmp_path / 'nope.bin'}", f"--tgt={tgt}", ck],
                     ["nope.bin", "no such file"]),
@@ -178,6 +259,14 @@ def test_register_bad_input(checkpoint, clouds, tmp_path):
         "noargs": ([ck], ["--src"]),
         "settings": ([f"--src={tgt}", f"--tgt={tgt}", "--ransac_threshold=-1", ck],
                      ["threshold"]),
+        "gt_missing": ([f"--src={tgt}", f"--tgt={tgt}", f"--gt={tmp_path / 'gt.txt'}", ck],
+                       ["gt.txt", "no such transform file"]),
+        "init_json": ([f"--src={tgt}", f"--tgt={tgt}", f"--init={bad_json}", ck],
+                      ["bad.json", 'no "transform" key']),
+        "gt_demo": (["--demo", f"--gt={bad_json}", ck], ["--demo has its own ground truth"]),
+        "radius": ([f"--src={tgt}", f"--tgt={tgt}", "--init_radius=3", ck], ["--init FILE"]),
+        "aligned": ([f"--src={tgt}", f"--tgt={tgt}", "--save_aligned=out.las", ck],
+                    ["out.las", "unknown point cloud extension '.las'"]),
     }
     r = subprocess.run([sys.executable, "-c", ERROR_DRIVER,
                         json.dumps([a for a, _ in cases.values()])], cwd=REPO,

@@ -117,6 +117,38 @@ def test_georeferenced_offset_gives_the_same_transform(model, pair, icp):
     np.testing.assert_allclose(r0.transform[:3, 3], SHIFT, atol=0.1)
 
 
+def test_register_with_an_initial_guess(model, pair):
+    """``init`` (caller's frames, here georeferenced: 1e6 m offset, so the guess is converted
+    into the local frames): the true transform keeps every match and registers as without it;
+    a guess 30 m off keeps none, and RANSAC finds no model, saying why."""
+    variables, config = model
+    src, tgt = pair
+    offset = np.array([1e6, 2e5, 0.0])
+    T_true = np.eye(4)
+    T_true[:3, 3] = SHIFT
+    r = pipeline.register(src + offset, tgt + offset, variables, config, RANSAC,
+                          preparation=AS_GIVEN, init=T_true)
+    assert r.success, r.failure
+    assert r.init.kept == r.init.total == r.num_matches == r.keypoints_src
+    S = np.eye(4)
+    S[:3, 3] = offset                # at 1e6 m, float32's rotation residue moves t: compare at 0
+    np.testing.assert_allclose((np.linalg.inv(S) @ r.transform @ S)[:3, 3], SHIFT, atol=0.05)
+    d = r.to_dict()
+    assert d["init"] == {"transform": T_true.tolist(), "radius_m": pipeline.INIT_RADIUS,
+                         "matches_kept": r.init.kept, "matches_total": r.init.total}
+    far = T_true.copy()
+    far[0, 3] += 30.0
+    r = pipeline.register(src, tgt, variables, config, RANSAC, preparation=AS_GIVEN, init=far)
+    assert not r.success and r.init.kept == 0 and r.num_matches == 0
+    assert r.keypoints_src == r.init.total > 0                  # the keypoints are all there
+    assert r.failure.startswith("RANSAC found no model (0 inliers among 0 matches)")
+    assert r.failure.endswith(f"(0 of {r.init.total} putative matches within 5 m of the "
+                              "initial guess)")
+    assert len(r.matches.src) == 0
+    with pytest.raises(ValueError, match="init_radius"):
+        pipeline.register(src, tgt, variables, config, RANSAC, init=far, init_radius=0.0)
+
+
 def _verification(shift_m: float, fitness_icp: float) -> Verification:
     T_icp = np.eye(4)
     T_icp[0, 3] = shift_m

@@ -1,0 +1,81 @@
+"""The trust rule (featnet_jax/acceptance.py TRUST_RULE) pinned on seeded cases of each class of
+its calibration (issue 26; benchmarks/trust_calibration.py, set of world seed 2): pairs made by
+the per-sensor simulator (featnet_jax.sim.sensor_tests.scan_pair) and registered by
+``pipeline.register`` with the shipped weights, as ``register`` registers them.
+
+- a correct answer, trusted: a hand-held OS0-128 pair in an indoor hall;
+- aliased answers the count-only rule of issue 18 trusted (inlier excess >= 16) and the rule
+  refuses: a parking garage pair registered one column bay off with 51 inliers against 0 by
+  chance, and a hand-held corridor pair slid along the corridor;
+- clouds of different places: two garages of different layouts (50 inliers beyond chance, a
+  bay grid that lines up), and a hall against a garage.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from featnet_jax import pipeline
+from featnet_jax.acceptance import TRUST_RULE
+from featnet_jax.evaluation.metrics import is_success
+from featnet_jax.geometry import rre_deg, rte
+from featnet_jax.pretrained import load_default
+from featnet_jax.sim.sensor_tests import SENSOR_TEST_MATRIX, scan_pair
+
+#: World seed of the calibration set these cases come from.
+SEED = 2
+
+
+def _cell(name: str):
+    return next(c for c in SENSOR_TEST_MATRIX if c.name == name)
+
+
+def _cloud(cell: str, idx: int) -> np.ndarray:
+    """Cloud ``idx`` of ``cell`` (pair ``idx // 2``), (N, 3) float64 metres."""
+    a, b, _, _ = scan_pair(_cell(cell), SEED, idx // 2)
+    return np.asarray((a, b)[idx % 2][:, :3], np.float64)
+
+
+def _truth(cell: str, pair: int) -> np.ndarray:
+    """Ground truth of pair ``pair``: cloud ``2 pair + 1`` into cloud ``2 pair``'s frame."""
+    return scan_pair(_cell(cell), SEED, pair)[2]
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_default()
+
+
+def _register(model, src, tgt):
+    variables, config = model
+    return pipeline.register(src, tgt, variables, config)
+
+
+def test_correct_hall_pair_is_trusted(model):
+    cell, pair = "os0_128/indoor_hall", 8
+    r = _register(model, _cloud(cell, 2 * pair + 1), _cloud(cell, 2 * pair))
+    T = _truth(cell, pair)
+    assert is_success(rte(r.transform, T), rre_deg(r.transform, T))
+    assert r.success and r.failure is None and r.trust is not None
+    assert r.trust.statistic("inlier_excess") >= 60
+
+
+@pytest.mark.parametrize("cell,pair,why", [
+    ("hdl64e/parking_garage", 10, "the inliers lie along one line"),
+    ("os0_128/corridor", 10, "registration not trusted"),
+])
+def test_aliased_pairs_are_refused(model, cell, pair, why):
+    r = _register(model, _cloud(cell, 2 * pair + 1), _cloud(cell, 2 * pair))
+    T = _truth(cell, pair)
+    assert not is_success(rte(r.transform, T), rre_deg(r.transform, T))   # aliased: wrong
+    assert r.trust.statistic("inlier_excess") >= TRUST_RULE["inlier_excess"]  # old rule: trusted
+    assert not r.success and why in r.failure and "\n" not in r.failure
+
+
+@pytest.mark.parametrize("src,tgt", [
+    (("hdl64e/parking_garage", 11), ("hdl64e/parking_garage", 1)),   # two garages, one grid
+    (("os0_128/indoor_hall", 20), ("hdl32e/parking_garage", 5)),     # a hall, a garage
+])
+def test_other_places_are_refused(model, src, tgt):
+    r = _register(model, _cloud(*src), _cloud(*tgt))
+    assert not r.success and r.failure.startswith("registration not trusted")
