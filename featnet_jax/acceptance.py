@@ -217,7 +217,7 @@ def evidence_of_record(record: dict, mode: str = "ransac") -> TrustEvidence:
 #: The trust rule: every bound must hold (``name: threshold``; the direction per
 #: :data:`TRUST_STATISTICS`). Fitted by ``benchmarks/trust_calibration.py analyse`` on the
 #: seed-2 per-sensor cells (the statistics chosen by two-fold cross-validation there, the
-#: thresholds rounded); its figures on the seed-3 cells: docs/failure_calibration.md.
+#: thresholds rounded); its figures on the seed-3 cells: docs/trust_calibration.md.
 #: ``inlier_excess >= 16`` is the count-only rule of issue 18, kept as the guard against
 #: clouds of other places; the others catch aliasing.
 TRUST_RULE: dict[str, float] = {"inlier_excess": 16, "mode_ratio": 0.50, "spread_share": 0.49,
