@@ -3,6 +3,7 @@ apart (icp_refine, icp_fitness); which answer register keeps: tests/test_registr
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from featnet_jax.geometry import make_transform, rotation_z, rte, transform_points
 from featnet_jax.refinement import icp_check, icp_fitness, icp_refine
@@ -26,8 +27,10 @@ def test_icp_check_is_icp_fitness_then_icp_refine():
     ref_before = icp_fitness(src, tgt, T0)
     ref_after = icp_refine(src, tgt, T0)
     np.testing.assert_array_equal(before.transform, T0)
-    assert before.fitness == ref_before.fitness and before.inlier_rmse == ref_before.inlier_rmse
-    np.testing.assert_allclose(after.transform, ref_after.transform, atol=1e-12)
+    # the same computation (Open3D sums over threads: equal up to rounding)
+    assert before.fitness == pytest.approx(ref_before.fitness, rel=1e-9)
+    assert before.inlier_rmse == pytest.approx(ref_before.inlier_rmse, rel=1e-9)
+    np.testing.assert_allclose(after.transform, ref_after.transform, atol=1e-9)
     assert rte(after.transform, T) < 0.02 and after.inlier_rmse < before.inlier_rmse
     # fewer iterations stop earlier (further from the truth or equal)
     _, short = icp_check(src, tgt, T0, max_iterations=1)
