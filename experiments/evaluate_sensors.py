@@ -21,12 +21,16 @@ evaluated with other settings is refused unless --overwrite. Then OUT/sensor_tab
 OUT/sensor_table.json (evaluation/sensor_table.py): per cell and method success %, mean RANSAC
 iterations and precision @1 m %, the cells of each sensor pooled (weighted by pairs), the mean
 over cells; --compare=OUT2 (another finished output root of the same cells) adds OUT2's 'ours'
-columns and whether this root's 'ours' is better or worse, per cell and per sensor.
+columns and whether this root's 'ours' is better or worse, per cell and per sensor, with
+paired tests of the two on the same pairs (matched by cell, pair and trial from each cell's
+pairs.csv): McNemar's p on success and a paired-bootstrap 95 % interval of the precision @1 m
+difference. Every success rate is shown with its Wilson 95 % interval.
 The table covers the cells chosen (--sensors / --scenes); output folders written by
 `experiments.evaluate` with the same settings count as finished.
 """
 from __future__ import annotations
 
+import csv
 import json
 import os
 import time
@@ -154,10 +158,30 @@ def cell_state(out_dir: Path, settings: dict[str, Any]) -> tuple[str, list[str]]
     return ("other", diff) if diff else ("done", [])
 
 
+def _read_pairs(path: Path) -> list[dict[str, str]] | None:
+    """The rows of a ``pairs.csv``; None when missing or unreadable."""
+    try:
+        with open(path, newline="") as fh:
+            return list(csv.DictReader(fh))
+    except (OSError, csv.Error, UnicodeDecodeError):
+        return None
+
+
 def _read_cells(root: Path, cells: list[Path]) -> list[sensor_table.CellResults]:
     return [sensor_table.CellResults(c.parent.name, c.name,
-                                     _read_json(root / c.parent.name / c.name / "results.json"))
+                                     _read_json(root / c.parent.name / c.name / "results.json"),
+                                     _read_pairs(root / c.parent.name / c.name / "pairs.csv"))
             for c in cells]
+
+
+def _unpaired(mine: list[sensor_table.CellResults],
+              compare: list[sensor_table.CellResults]) -> list[str]:
+    """The cells compared without per-pair records of 'ours' on both sides."""
+    m = sensor_table.COMPARED_METHOD
+    return [f"{a.sensor}/{a.scene}" for a, b in zip(mine, compare)
+            if sensor_table.method_figures(b.results, m) is not None
+            and (sensor_table.pair_records(a.pairs, m) is None
+                 or sensor_table.pair_records(b.pairs, m) is None)]
 
 
 def _weights_of(root: Path, cells: list[Path]) -> str | None:
@@ -201,6 +225,14 @@ def write_table(out_root: Path, cells: list[Path], methods: list[str],
                   if _pairs(a) is not None and _pairs(b) is not None and _pairs(a) != _pairs(b)]
         if uneven:
             notes.append(f"Pairs differ between the two roots in {', '.join(uneven)}.")
+        try:
+            unpaired = _unpaired(mine, compare)
+        except ValueError as e:
+            raise UserError(f"--compare={FLAGS.compare}: a pairs.csv does not parse: {e}")
+        if unpaired:
+            notes.append("No paired tests in " + ", ".join(unpaired) + ": a pairs.csv with "
+                         "the columns " + ", ".join(sensor_table.PAIR_KEYS) + " is missing on "
+                         "one side (evaluate the cell again to write it).")
     table = sensor_table.sensor_table(mine, methods, compare)
     md = sensor_table.table_markdown(
         table, f"Registration per sensor ({len(cells)} cells of {FLAGS.data_dir})", label, notes)

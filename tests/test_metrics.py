@@ -88,7 +88,7 @@ def test_aggregate_registration():
     i1 = M.threshold_index(M.DEFAULT_THRESHOLDS, 1.0)
     assert r["precision_1m"] == pytest.approx((i1 % 11 + 3) / 40)
     md = M.results_markdown({"ours": r}, "t")
-    assert "arccos" in md and "66.67 %" in md
+    assert "arccos" in md and "| 66.67 % [21-94] |" in md          # Wilson 95 %, 2 of 3
     assert M.is_success(1.99, 4.99) and not M.is_success(2.0, 1.0) and not M.is_success(1, 5)
 
 

@@ -8,10 +8,12 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 
 from _cli import run_cli
 from featnet_jax.evaluation import sensor_table as st
+from featnet_jax.evaluation.intervals import mcnemar, paired_bootstrap_precision, wilson_interval
 from featnet_jax.sim import sensor_tests
 from featnet_jax.sim.scenes import SCENES
 
@@ -46,14 +48,18 @@ def test_rows_pooled_and_mean_by_hand():
     json.dumps(t)     # JSON-ready
     assert [(c["sensor"], c["scene"], c["num_pairs"]) for c in t["cells"]] == [
         ("vlp16", "street", 10), ("vlp16", "parking_garage", 5), ("os0_128", "corridor", 4)]
-    assert t["cells"][1]["methods"]["ours"] == {"num_pairs": 5, "success_rate": 0.2,
-                                                "avg_iterations": 10000.0, "precision_1m": None}
+    garage = t["cells"][1]["methods"]["ours"]
+    assert garage == {"num_pairs": 5, "success_rate": 0.2, "avg_iterations": 10000.0,
+                      "precision_1m": None, "num_success": 1,
+                      "success_ci": pytest.approx(list(wilson_interval(1, 5)))}
     vlp, os0 = t["sensors"]
     assert (vlp["sensor"], vlp["cells"], vlp["num_pairs"]) == ("vlp16", 2, 15)
     ours = vlp["methods"]["ours"]
     assert ours["success_rate"] == pytest.approx((9 + 1) / 15)      # 9 of 10 and 1 of 5 pairs
     assert ours["avg_iterations"] == pytest.approx((10 * 9000 + 5 * 10000) / 15)
     assert ours["precision_1m"] == pytest.approx(0.08)              # the cell with a figure
+    assert ours["num_success"] == 10
+    assert ours["success_ci"] == pytest.approx(list(wilson_interval(10, 15)))
     iss = vlp["methods"]["iss_fpfh"]
     assert iss["success_rate"] == pytest.approx((7 + 2) / 15)
     assert iss["precision_1m"] == pytest.approx((10 * 0.05 + 5 * 0.02) / 15)
@@ -65,6 +71,10 @@ def test_rows_pooled_and_mean_by_hand():
     assert mean["methods"]["ours"]["precision_1m"] == pytest.approx((0.08 + 0.2) / 2)
     assert mean["methods"]["iss_fpfh"]["success_rate"] == pytest.approx((0.7 + 0.4 + 0.25) / 3)
     assert "compare" not in mean
+    assert mean["methods"]["ours"]["success_ci"] is None           # an average of rates
+    md = st.table_markdown(t, "T")
+    assert "| vlp16 | street | 10 | 90.0 % [60-98] | 9000 | 8.0 |" in md   # Wilson, 9 of 10
+    assert "| 3 | 19 | 53.3 | 7667 |" in md
 
 
 def test_compare_verdicts_over_common_cells():
@@ -73,7 +83,7 @@ def test_compare_verdicts_over_common_cells():
     assert street["verdict"]["verdict"] == "better"
     assert street["verdict"]["key"] == "success_rate"
     assert street["verdict"]["difference"] == pytest.approx(0.1)
-    assert garage == {"cells": 0, "mine": None, "other": None, "verdict": None}
+    assert garage == {"cells": 0, "mine": None, "other": None, "verdict": None, "paired": None}
     assert corridor["verdict"]["verdict"] == "worse"           # same success, lower precision
     assert corridor["verdict"]["key"] == "precision_1m"
     assert corridor["verdict"]["difference"] == pytest.approx(0.2 - 0.25)
@@ -89,13 +99,66 @@ def test_compare_verdicts_over_common_cells():
                                                       "difference": 0.0}
     md = st.table_markdown(t, "T", "B", notes=["a note"])
     rows = [ln for ln in md.splitlines() if ln.startswith("| vlp16 |")]
-    assert rows[0].endswith("| 80.0 | 9500 | 7.0 | better (+10.0 pp success) |")
-    assert rows[1].endswith("| 20.0 | 10000 | n/a | n/a | n/a | n/a | n/a |")
-    assert rows[2].endswith("| better (+10.0 pp success) (1 of 2 cells) |")      # pooled
-    assert "| os0_128 | corridor | 4 | 50.0 | 4000 | 20.0 |" in md
+    assert rows[0].endswith("| 80.0 % [49-94] | 9500 | 7.0 | better (+10.0 pp success) "
+                            "| n/a | n/a |")                  # no pairs.csv rows: no paired test
+    assert rows[1].endswith("| 20.0 % [4-62] | 10000 | n/a | n/a | n/a | n/a | n/a | n/a "
+                            "| n/a |")
+    assert rows[2].endswith("| better (+10.0 pp success) (1 of 2 cells) | n/a | n/a |")  # pooled
+    assert "| os0_128 | corridor | 4 | 50.0 % [15-85] | 4000 | 20.0 |" in md
     assert "worse (-5.0 pp prec@1m)" in md and "B ours success %" in md and "a note" in md
     with pytest.raises(ValueError, match="os0_128/corridor"):
         st.sensor_table(CELLS, ["ours"], OTHER[:2])
+
+
+def _rows(method: str, success, correct, overlap, trial: int = 0) -> list[dict]:
+    """pairs.csv rows as csv.DictReader reads them (strings), pairs numbered from 0."""
+    return [{"method": method, "pair": str(i), "idx1": "0", "idx2": "1", "trial": str(trial),
+             "success": str(bool(s)), "correct_1m": str(c), "n_overlap": str(o)}
+            for i, (s, c, o) in enumerate(zip(success, correct, overlap))]
+
+
+def test_compare_paired_tests_match_pairs():
+    """McNemar and the precision bootstrap of a row are those of its matched pairs: matched by
+    (cell, pair, trial), other methods' rows and unmatched pairs left out, cells pooled."""
+    sa = [True] * 8 + [False] * 2
+    sb = [True] * 5 + [False] * 3 + [True, False]                # A only 3, B only 1
+    ca, cb, ov = [8, 9, 7, 8, 9, 7, 8, 9, 2, 1], [5, 6, 4, 5, 6, 4, 5, 6, 2, 1], [20] * 10
+    ours_a = _rows("ours", sa, ca, ov)
+    ours_b = _rows("ours", sb, cb, ov)
+    street_a = ours_a + _rows("iss_fpfh", [False] * 10, [0] * 10, ov)   # another method
+    street_b = ours_b + _rows("ours", [True], [20], [20], trial=1)      # unmatched (trial 1)
+    corr_a, corr_b = _rows("ours", [True, True], [3, 4], [10, 10]), _rows(
+        "ours", [False, True], [1, 1], [10, 10])
+    mine = [dataclasses.replace(CELLS[0], pairs=street_a), CELLS[1],
+            dataclasses.replace(CELLS[2], pairs=corr_a)]
+    other = [dataclasses.replace(OTHER[0], pairs=street_b), OTHER[1],
+             dataclasses.replace(OTHER[2], pairs=corr_b)]
+    t = st.sensor_table(mine, ["ours"], other, seed=5)
+    json.dumps(t)
+    street = t["cells"][0]["compare"]["paired"]
+    assert (street["pairs"], street["cells"]) == (10, 1)
+    ref = mcnemar(sa, sb)
+    assert street["mcnemar"] == {"b_only": 1, "a_only": 3, "p_value": pytest.approx(ref.p_value)}
+    d, lo, hi, p = paired_bootstrap_precision(ca, ov, cb, ov, np.random.default_rng(5))
+    assert street["precision"] == pytest.approx({"difference": d, "lo": lo, "hi": hi, "p": p})
+    assert d == pytest.approx((sum(ca) - sum(cb)) / 200) and lo > 0
+    assert t["cells"][1]["compare"]["paired"] is None            # garage: not in the other root
+    mean = t["mean"]["compare"]["paired"]                        # street + corridor pooled
+    assert (mean["pairs"], mean["cells"]) == (12, 2)
+    assert mean["mcnemar"]["a_only"] == 4 and mean["mcnemar"]["b_only"] == 1
+    assert mean["precision"]["difference"] == pytest.approx(
+        (sum(ca) + 7) / 220 - (sum(cb) + 2) / 220)
+    assert t["sensors"][1]["compare"]["paired"]["pairs"] == 2
+    assert st.sensor_table(mine, ["ours"], other, seed=5) == t   # seeded
+    md = st.table_markdown(t, "T", "B")
+    row = next(ln for ln in md.splitlines() if ln.startswith("| vlp16 | street |"))
+    assert row.endswith(f"| {ref.p_value:.3f} (3 vs 1) | {100 * d:+.1f} [{100 * lo:+.1f}, "
+                        f"{100 * hi:+.1f}] p {p:.3f} |")
+    assert "McNemar p (ours only vs B only)" in md
+    assert st.pair_records([{"method": "ours", "pair": "0", "trial": "0", "success": "True"}],
+                           "ours") is None                       # an older pairs.csv layout
+    with pytest.raises(ValueError, match="success"):
+        st.pair_records([{**_rows("ours", [True], [1], [2])[0], "success": "maybe"}], "ours")
 
 
 def test_settings_differences():
@@ -146,6 +209,10 @@ def test_cli_end_to_end(checkpoint, tmp_path):
     table = json.loads((out / "sensor_table.json").read_text())
     assert {row["compare"]["verdict"]["verdict"]
             for row in table["cells"] + table["sensors"] + [table["mean"]]} == {"same"}
+    paired = [row["compare"]["paired"] for row in table["cells"] + [table["mean"]]]
+    assert [p["pairs"] for p in paired] == [1, 1, 2]         # matched from pairs.csv
+    assert {(p["mcnemar"]["p_value"], p["precision"]["difference"]) for p in paired} == {
+        (1.0, 0.0)}                                          # itself: no difference
 
     r = run_cli("evaluate_sensors", *[a for a in common if "detector_stride" not in a])
     assert r.returncode == 2, r.stderr

@@ -240,9 +240,22 @@ def _fmt(x: float, spec: str) -> str:
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
 
 
+def _success_text(r: Mapping[str, Any]) -> str:
+    """``85.00 % [73-92]``: the success rate and its Wilson 95 % interval in % (the interval
+    left out without ``num_success`` / ``num_pairs``)."""
+    text = f"{_fmt(100 * r['success_rate'], '.2f')} %"
+    k, n = r.get("num_success"), r.get("num_pairs")
+    if k is None or not n:
+        return text
+    from featnet_jax.evaluation.intervals import wilson_interval
+    lo, hi = wilson_interval(int(k), int(n))
+    return f"{text} [{100 * lo:.0f}-{100 * hi:.0f}]"
+
+
 def results_markdown(results: Mapping[str, Mapping[str, Any]], title: str,
                      names: Mapping[str, str] | None = None) -> str:
-    """A table like the paper's Table 2 (RTE, RRE, success, iterations) plus precision at 1 m."""
+    """A table like the paper's Table 2 (RTE, RRE, success, iterations) plus precision at 1 m;
+    the success rate with its Wilson 95 % interval (``num_success`` of ``num_pairs``)."""
     names = names or {}
     lines = [f"# {title}", "",
              "| Method | RTE (m) | RRE (deg) | Success | Trusted (wrong) | Avg # iter | "
@@ -252,7 +265,7 @@ def results_markdown(results: Mapping[str, Mapping[str, Any]], title: str,
         lines.append(
             f"| {names.get(key, key)} | {_fmt(r['rte_mean'], '.3f')} ± {_fmt(r['rte_std'], '.3f')} "
             f"| {_fmt(r['rre_mean'], '.2f')} ± {_fmt(r['rre_std'], '.2f')} "
-            f"| {_fmt(100 * r['success_rate'], '.2f')} % "
+            f"| {_success_text(r)} "
             f"| {_fmt(100 * r.get('trusted_rate', float('nan')), '.1f')} % "
             f"({r.get('wrong_trusted', 0)}) | {_fmt(r['avg_iterations'], '.0f')} "
             f"| {_fmt(100 * r['precision_1m'], '.1f')} % | {_fmt(r['rte_mean_all'], '.3f')} "
@@ -260,7 +273,8 @@ def results_markdown(results: Mapping[str, Mapping[str, Any]], title: str,
             f"| {r['num_pairs']} |")
     lines += ["",
               f"RTE/RRE mean ± std over the successful pairs (success: RTE < {SUCCESS_RTE:g} m and "
-              f"RRE < {SUCCESS_RRE:g} deg); 'all' columns average over every pair. "
+              f"RRE < {SUCCESS_RRE:g} deg; in brackets its Wilson 95 % interval over the pairs, "
+              "evaluation/intervals.py); 'all' columns average over every pair. "
               f"{RRE_DEFINITION}. Precision @1 m (paper Fig. 4): of the keypoints of cloud 1 within "
               f"{OVERLAP_RADIUS} m of the warped cloud 2, the share whose nearest descriptor in "
               "cloud 2 lies within 1 m of its true position. No ICP. Trusted: the pairs "
