@@ -25,6 +25,14 @@ inlier lift (inliers / chance inliers) >= 4.14 gives 6 of 600 and 197 of 200; st
 the cap 0 of 600 but only 115 of 200 (57.5 %). The classes touch: expect about 1 % false
 accepts on other data. Cost: 3 extra RANSAC runs to the cap per pair (about 30 ms on 2 CPU
 cores; 75 ms per pair in the calibration run, JIT included, on a shared CPU).
+
+That count-only rule is now the guard of the trust rule (issue 26, the second half of this
+module): on simulated cells of every sensor and scene kind it alone trusted 12.3 % of wrong
+answers, most of them overlapping pairs registered one repetition off (aliasing) and clouds of
+other places of one layout grid. :class:`TrustEvidence` adds the checks of
+:mod:`featnet_jax.verification`, and :data:`TRUST_RULE` bounds four statistics, fitted by
+``benchmarks/trust_calibration.py`` (docs/trust_calibration.md: 1.3 % of wrong answers and
+63.9 % of correct ones trusted on held-out cells).
 """
 from __future__ import annotations
 
