@@ -337,6 +337,19 @@ def decide(verification: Verification, num_inliers: int, num_matches: int, null_
 
 # ------------------------------------------------------------------------------ the pipeline
 
+def _checked_init(init: np.ndarray | None, init_radius: float) -> np.ndarray | None:
+    """``init`` as a (4, 4) float64 array (None stays None); ``ValueError`` for a non-finite or
+    misshapen guess or a radius that is not > 0."""
+    if init is None:
+        return None
+    init = np.array(init, np.float64)
+    if init.shape != (4, 4) or not np.isfinite(init).all():
+        raise ValueError(f"init: expected a finite (4, 4) transform, got shape {init.shape}")
+    if not init_radius > 0:
+        raise ValueError(f"init_radius: expected > 0 metres, got {init_radius}")
+    return init
+
+
 def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetConfig,
              ransac_config: RansacConfig = RansacConfig(), seed: int = 0, icp: bool = False,
              icp_distance: float = ICP_MAX_DISTANCE, preparation: Preparation = Preparation(),
@@ -373,12 +386,7 @@ def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetCo
       :class:`PairRegistration` (transform in the caller's frames, float64); a failure or an
       untrusted result is reported in it (``success`` False, ``failure``), not raised.
     """
-    if init is not None:
-        init = np.array(init, np.float64)
-        if init.shape != (4, 4) or not np.isfinite(init).all():
-            raise ValueError(f"init: expected a finite (4, 4) transform, got shape {init.shape}")
-        if not init_radius > 0:
-            raise ValueError(f"init_radius: expected > 0 metres, got {init_radius}")
+    init = _checked_init(init, init_radius)
     timing = {}
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
@@ -393,6 +401,55 @@ def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetCo
         f_tgt = extract_features(variables, p_tgt.points, config)
     t3 = time.perf_counter()
     timing["prepare"], timing["features_src"], timing["features_tgt"] = t1 - t0, t2 - t1, t3 - t2
+    return register_described(
+        Described(p_src, f_src), Described(p_tgt, f_tgt), config, ransac_config, seed, icp,
+        icp_distance, preparation, preparation_tgt, init, init_radius, timing,
+        {"features_src": c_src, "features_tgt": c_tgt})
+
+
+class Described(NamedTuple):
+    """A cloud as prepared (:func:`featnet_jax.preparation.prepare`) and its features
+    (:func:`extract_features`): what :func:`register_described` registers, e.g. from a cache
+    of a drive's scans (``featnet_jax.loop_closure``).
+
+    Attributes:
+      cloud: :class:`~featnet_jax.preparation.PreparedCloud` (local float32 points, origin,
+        levelling).
+      features: NumPy :class:`Features` of ``cloud.points`` (local frame).
+    """
+
+    cloud: PreparedCloud
+    features: Features
+
+
+def describe(points: np.ndarray, variables: Any, config: FeatNetConfig,
+             preparation: Preparation = Preparation(), rng: np.random.Generator | None = None,
+             name: str = "cloud") -> Described:
+    """Prepare ``points (N, 3)`` (metres, the caller's frame) and extract its features: the
+    per-cloud half of :func:`register`. ``rng`` draws the random subset (None: seed 0);
+    ``name`` names the cloud in errors."""
+    rng = np.random.default_rng(0) if rng is None else rng
+    cloud = prepare(points, rng, preparation, name)
+    return Described(cloud, extract_features(variables, cloud.points, config))
+
+
+def register_described(src: Described, tgt: Described, config: FeatNetConfig,
+                       ransac_config: RansacConfig = RansacConfig(), seed: int = 0,
+                       icp: bool = False, icp_distance: float = ICP_MAX_DISTANCE,
+                       preparation: Preparation = Preparation(),
+                       preparation_tgt: Preparation | None = None,
+                       init: np.ndarray | None = None, init_radius: float = INIT_RADIUS,
+                       timing: dict[str, float] | None = None,
+                       compilation: dict[str, Compilation] | None = None) -> PairRegistration:
+    """The per-pair half of :func:`register` (stages 3-5: matching and RANSAC, the checks, the
+    answer and the trust rule) on two :class:`Described` clouds; the arguments as
+    :func:`register`'s (``preparation`` / ``preparation_tgt`` and ``config`` recorded in the
+    result; ``timing``: seconds of the stages already run). The same result as :func:`register`
+    for the same clouds, features and seed."""
+    init = _checked_init(init, init_radius)
+    timing = dict(timing or {})
+    p_src, f_src, p_tgt, f_tgt = src.cloud, src.features, tgt.cloud, tgt.features
+    t3 = time.perf_counter()
     frames = (p_src.origin, p_tgt.origin, p_src.rotation, p_tgt.rotation)
     f_match, guess = f_src, None          # f_match: the source keypoints RANSAC may match
     if init is not None:
@@ -430,8 +487,7 @@ def register(src: np.ndarray, tgt: np.ndarray, variables: Any, config: FeatNetCo
         features_src=f_src, features_tgt=f_tgt, matches=matches, src=p_src, tgt=p_tgt,
         timing_s=timing, config=config, ransac_config=ransac_config, preparation=preparation,
         seed=seed, transform_ransac=from_local(T_ransac, *frames), icp=outcome,
-        preparation_tgt=preparation_tgt,
-        compilation={"features_src": c_src, "features_tgt": c_tgt},
+        preparation_tgt=preparation_tgt, compilation=dict(compilation or {}),
         verification=verification, trust=trust, init=guess)
 
 

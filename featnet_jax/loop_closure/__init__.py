@@ -1,0 +1,1 @@
+"""Loop closure for Lidar odometry: pose graph optimisation (GTSAM), trajectory metrics (evo)."""
