@@ -21,6 +21,7 @@ trusted registrations only, a pose graph, the corrected trajectory.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import time
@@ -37,12 +38,14 @@ from featnet_jax.loop_closure import candidates as cand
 from featnet_jax.loop_closure import metrics, pose_graph, scan_cache
 from featnet_jax.loop_closure.engine import run_tasks
 from featnet_jax.loop_closure.tasks import (ModelSpec, PairTask, PriorGate, ScanTask,
-                                            describe_scan, register_pair)
+                                            describe_scan, model, register_pair)
 from featnet_jax.preparation import Preparation
 from featnet_jax.trajectories import Trajectory, relative, write_trajectory
 
 #: The run folder's files.
 EDGES_FILE = "loop_edges.jsonl"
+#: What the edges of :data:`EDGES_FILE` depend on beside the features (written first).
+EDGES_SETTINGS_FILE = "loop_edges.settings.json"
 SUMMARY_FILE = "summary.json"
 GRAPH_FILE = "graph.g2o"
 PLOT_FILE = "trajectory.png"
@@ -125,7 +128,7 @@ def _read_edges(path: Path) -> dict[tuple[int, int], dict]:
 
 def _cache_settings(spec: ModelSpec, s: ClosureSettings) -> dict[str, Any]:
     return {"checkpoint": spec.checkpoint, "weights": spec.weights,
-            "config": None if spec.config is None else dataclasses.asdict(spec.config),
+            "config": dataclasses.asdict(model(spec)[1]),
             "preparation": dataclasses.asdict(s.preparation), "seed": s.seed, "cols": s.cols}
 
 
@@ -143,11 +146,39 @@ def describe_scans(scans: Sequence[Path], cache_dir: Path, spec: ModelSpec, s: C
             "seconds": round(time.perf_counter() - t0, 3)}
 
 
+def _edge_settings(trajectory: Trajectory, s: ClosureSettings) -> dict[str, Any]:
+    """What a loop edge's record depends on beside the two scans' features: the registration
+    settings and the trajectory (its priors)."""
+    digest = hashlib.sha256(np.ascontiguousarray(trajectory.poses, np.float64).tobytes())
+    return json.loads(json.dumps(
+        {"gate": dataclasses.asdict(s.gate), "ransac": dataclasses.asdict(s.ransac),
+         "icp": s.icp, "seed": s.seed, "orientation": trajectory.orientation,
+         "trajectory_sha256": digest.hexdigest()}))
+
+
+def check_edge_settings(edges_path: Path, settings: dict[str, Any]) -> None:
+    """Record ``settings`` beside ``edges_path`` (:data:`EDGES_SETTINGS_FILE`), or check that the
+    edges already there were registered with the same ones (:class:`UserError` naming the
+    first difference: delete the edges file to register them again, the features are kept)."""
+    path = edges_path.with_name(EDGES_SETTINGS_FILE)
+    if path.exists() and edges_path.exists():
+        old = json.loads(path.read_text())
+        if old != settings:
+            key = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))[0]
+            raise UserError(f"{edges_path}: loop edges registered with other settings ({key}: "
+                            f"{old.get(key)!r} there, {settings.get(key)!r} now); delete that "
+                            "file to register them again (the cached features are kept), or "
+                            "use another --output_dir")
+        return
+    path.write_text(json.dumps(settings, indent=1))
+
+
 def register_candidates(found: Sequence[cand.Candidate], trajectory: Trajectory, cache_dir: Path,
                         edges_path: Path, spec: ModelSpec, s: ClosureSettings,
                         engine: str = "local", client: Any = None) -> tuple[list[dict], dict]:
     """Stage 3: register every candidate not yet in ``edges_path`` (appending each chunk's
     records), then return all records in candidate order and ``{"computed", "seconds"}``."""
+    check_edge_settings(edges_path, _edge_settings(trajectory, s))
     done = _read_edges(edges_path)
     todo = [c for c in found if (c.i, c.j) not in done]
     tasks = [PairTask(c.i, c.j, os.fspath(cache_dir), spec,

@@ -82,6 +82,10 @@ class PriorGate:
     """How far a loop edge may lie from the trajectory's relative pose (the prior) and still
     be kept, and how the prior restricts RANSAC's matches.
 
+    The defaults allow for a hand-held Lidar-inertial odometry's yaw drift (up to ~5 deg per
+    100 m); a vehicle's Lidar odometry drifts less (~1 deg per 100 m), and a smaller
+    ``yaw_drift_deg_per_m`` then refuses more wrong answers.
+
     Attributes:
       floor_m: the translation allowance at zero distance travelled, metres.
       drift_per_m: the translation allowance added per metre travelled between the scans.
@@ -92,7 +96,7 @@ class PriorGate:
     floor_m: float = 3.0
     drift_per_m: float = 0.02
     floor_deg: float = 5.0
-    yaw_drift_deg_per_m: float = 0.02
+    yaw_drift_deg_per_m: float = 0.05
 
     def bounds(self, travelled_m: float) -> tuple[float, float]:
         """``(metres, degrees)`` a loop edge may lie from the prior after ``travelled_m``."""
