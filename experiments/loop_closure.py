@@ -122,11 +122,14 @@ def _with_times(traj, path: str):
 
 
 def _print_summary(s: dict) -> None:
-    print(f"{s['scans']} scans ({s['features']['computed']} described now, "
-          f"{s['cost']['seconds_per_scan']:.2f} s each); {s['candidates']} candidates "
-          f"({s['registrations']['computed']} registered now, "
-          f"{s['cost']['seconds_per_candidate']:.2f} s each); {s['trusted_loop_edges']} trusted "
-          "loop edges")
+    def each(key: str) -> str:
+        value = s["cost"][key]
+        return "" if value is None else f", {value:.2f} s each"
+
+    print(f"{s['scans']} scans ({s['features']['computed']} described now"
+          f"{each('seconds_per_scan')}); {s['candidates']} candidates "
+          f"({s['registrations']['computed']} registered now{each('seconds_per_candidate')}); "
+          f"{s['trusted_loop_edges']} trusted loop edges")
     if s.get("graph"):
         g = s["graph"]
         print(f"pose graph: {g['odometry_edges']} odometry + {g['loop_edges']} loop edges, error "

@@ -7,6 +7,11 @@ r"""Train 3DFeat-Net: phase 1 (pretrain) then phase 2 (full), resumable, on all 
   python -m experiments.train --dataset=tiny --data_dir=DATA --workdir=RUN \
       --set=optimizer.lr=1e-4 --set=full_steps=50
 
+Fine-tuning shipped weights (or any weights file or run) with the config's loss, e.g. the
+paper's weak loss on your own drive (``experiments.make_training_set``), full phase only:
+
+  python -m experiments.train --dataset=oxford --data_dir=DATA --workdir=RUN --init_from=default
+
 ``--dataset`` picks ``configs/<dataset>.py`` (oxford, kitti, synthetic, tiny); ``--config`` names a
 config file instead, and ``--config.FIELD=VALUE`` overrides its fields; ``--set FIELD=VALUE``
 (repeatable) overrides fields of either. The resolved config is written to WORKDIR/config.json.
@@ -30,6 +35,7 @@ from ml_collections import config_flags
 
 import configs
 from experiments._cli import run_main
+from featnet_jax import pretrained, warm_start
 from featnet_jax.errors import UserError
 from featnet_jax.train_loop import train_and_evaluate
 
@@ -41,7 +47,14 @@ config_flags.DEFINE_config_file("config", None, "a config file (configs/*.py); i
 flags.DEFINE_multi_string("set", [], "FIELD=VALUE override of the config (dotted, repeatable)")
 flags.DEFINE_string("data_dir", None, "dataset root (train/, clusters/); sets config.data_dir")
 flags.DEFINE_string("workdir", None, "output folder: checkpoints, logs, config.json", required=True)
-flags.DEFINE_enum("phase", "both", ["pretrain", "full", "both"], "training phase(s) to run")
+flags.DEFINE_enum("phase", "both", ["pretrain", "full", "both"], "training phase(s) to run "
+                  "(with --init_from: full)")
+flags.DEFINE_string("init_from", None, "fine-tune: start the full phase from these weights, the "
+                    "whole network, skipping pretraining: the name of shipped weights ("
+                    + (", ".join(pretrained.available_weights()) or "none") + ") or a weights "
+                    "file / folder / training run. Sets config.init_from and init_parts='all' "
+                    "and takes the weights' architecture (model.orientation, widths, radius, ...; "
+                    "featnet_jax/warm_start.py ARCHITECTURE_FIELDS); --set still overrides")
 flags.DEFINE_integer("stop_at_step", None, "stop after this global step (pretrain steps count "
                      "first), saving a checkpoint; restart the command to continue")
 flags.DEFINE_bool("progress", True, "show a progress bar")
@@ -81,8 +94,21 @@ def apply_override(config: ml_collections.ConfigDict, assignment: str) -> None:
     node[leaf] = value
 
 
+def apply_init_from(config: ml_collections.ConfigDict, init_from: str) -> None:
+    """Fine-tune from ``init_from`` (a shipped name or a path, ``warm_start.resolve_init_source``):
+    ``config.init_from`` its path, ``init_parts = "all"``, and the weights' architecture fields
+    (``warm_start.init_model_fields``) in ``config.model``."""
+    source = warm_start.resolve_init_source(init_from)
+    config.init_from = str(source)
+    config.init_parts = "all"
+    for name, value in warm_start.init_model_fields(source).items():
+        old = config.model.get(name)
+        config.model[name] = type(old)(value) if isinstance(old, (list, tuple)) else value
+
+
 def resolve_config() -> ml_collections.ConfigDict:
-    """The config from --config or --dataset, with --data_dir and --set applied."""
+    """The config from --config or --dataset, with --init_from, --set and --data_dir applied
+    (in that order)."""
     if FLAGS.config is not None:
         config = FLAGS.config
     elif FLAGS.dataset:
@@ -90,6 +116,8 @@ def resolve_config() -> ml_collections.ConfigDict:
     else:
         raise UserError("pass --dataset (one of " + ", ".join(sorted(configs.CONFIGS)) +
                         ") or --config=configs/NAME.py")
+    if FLAGS.init_from:
+        apply_init_from(config, FLAGS.init_from)
     for a in FLAGS.set:
         apply_override(config, a)
     if FLAGS.data_dir:
@@ -106,8 +134,14 @@ def main(argv: list[str]) -> int:
         jax.distributed.initialize(coordinator_address=FLAGS.coordinator_address,
                                    num_processes=FLAGS.num_processes,
                                    process_id=FLAGS.process_id)
+    phase = FLAGS.phase
+    if FLAGS.init_from:
+        if FLAGS["phase"].present and phase != "full":
+            raise UserError(f"--init_from starts the full phase from those weights (no "
+                            f"pretraining); drop --phase={phase} or pass --phase=full")
+        phase = "full"
     config = resolve_config()
-    summary = train_and_evaluate(config, FLAGS.workdir, phase=FLAGS.phase,
+    summary = train_and_evaluate(config, FLAGS.workdir, phase=phase,
                                  stop_at_step=FLAGS.stop_at_step, progress=FLAGS.progress)
     if jax.process_index() == 0:
         for name, res in summary["phases"].items():

@@ -1,9 +1,11 @@
 """Warm start of the full phase: the descriptor (or the whole network) of an earlier run.
 
 The paper's phase 2 starts from the descriptor trained in phase 1 with a freshly initialised
-detector (Sec. 4; REFERENCE.md "Training protocol"). ``config.init_from`` names another run to
-start from instead, and ``config.init_parts = "all"`` takes its whole network (to continue a
-run under a changed setting such as ``model.orientation``).
+detector (Sec. 4; REFERENCE.md "Training protocol"). ``config.init_from`` names another run,
+a weights file or the name of shipped weights (``default``, ...) to start from instead, and
+``config.init_parts = "all"`` takes its whole network (to continue a run under a changed
+setting such as ``model.orientation``, or to fine-tune shipped weights: ``experiments.train
+--init_from=NAME``).
 """
 from __future__ import annotations
 
@@ -22,6 +24,46 @@ log = logging.getLogger(__name__)
 
 #: what ``init_parts`` may take from the earlier run.
 INIT_PARTS = ("descriptor", "all")
+#: ``FeatNetConfig`` fields that say what a network's parameters mean (its layers and how its
+#: clusters are normalised and rotated): fine-tuning named weights (``experiments.train
+#: --init_from``) takes these from the weights' config (:func:`init_model_fields`).
+ARCHITECTURE_FIELDS = ("radius", "descriptor_dim", "detector_mlp", "detector_head",
+                       "descriptor_mlp", "descriptor_mid", "bn_decay", "bn_epsilon",
+                       "use_attention", "use_rotation", "orientation")
+
+
+def resolve_init_source(init_from: str) -> Path:
+    """``config.init_from`` as a path: an existing file or folder (a weights file or folder, a
+    training run) as it is, else the shipped weights of that name
+    (``featnet_jax/weights/NAME.msgpack``, ``pretrained.available_weights``).
+
+    Raises:
+      CheckpointError: neither a path nor a shipped name (the message lists the names).
+    """
+    from featnet_jax import pretrained   # the shipped weights' reader
+
+    path = Path(init_from)
+    if path.exists():
+        return path
+    if init_from in pretrained.available_weights():
+        return pretrained.DEFAULT_WEIGHTS_DIR / (init_from + pretrained.WEIGHTS_SUFFIX)
+    raise CheckpointError(
+        f"init_from {init_from!r}: no such file or folder, and not the name of shipped weights "
+        f"(shipped: {', '.join(pretrained.available_weights()) or 'none'})")
+
+
+def init_model_fields(source: Path) -> dict:
+    """The :data:`ARCHITECTURE_FIELDS` of the config of the weights at ``source`` (a ``.msgpack``
+    file or a weights folder, as :func:`resolve_init_source` gives); ``{}`` for a training run,
+    whose config this run is expected to share (its shapes are still checked)."""
+    from featnet_jax import pretrained
+
+    source = Path(source)
+    if not (source.is_file() or (source / pretrained.WEIGHTS_FILE).is_file()):
+        return {}
+    _, cfg = pretrained.load_variables(source, check=False)
+    values = cfg.to_dict()
+    return {k: values[k] for k in ARCHITECTURE_FIELDS if k in values}
 
 
 def _variables_of(path: Path) -> dict:
@@ -68,11 +110,12 @@ def init_from_run(path: Path, state, parts: str = "descriptor"):
 
 
 def warm_start_full(config: ml_collections.ConfigDict, workdir: Path, state):
-    """The fresh state of a full phase, initialised from ``config.init_from`` (default: this
-    run's pretrain checkpoints) as ``config.init_parts`` says; unchanged, with a warning, when
-    there is nothing to start from."""
+    """The fresh state of a full phase, initialised from ``config.init_from`` (a path or the
+    name of shipped weights, :func:`resolve_init_source`; default: this run's pretrain
+    checkpoints) as ``config.init_parts`` says; unchanged, with a warning, when this run has no
+    pretrain checkpoint to start from."""
     src = config.get("init_from") or ""
-    src = Path(src) if src else phase_dir(workdir, "pretrain")
+    src = resolve_init_source(src) if src else phase_dir(workdir, "pretrain")
     if src.exists() and (not src.is_dir() or any(src.iterdir())):
         parts = config.get("init_parts") or "descriptor"
         state = init_from_run(src, state, parts)

@@ -14,13 +14,18 @@ from scipy.spatial import cKDTree
 
 #: Default search radius between two scans' positions by the trajectory, metres.
 RADIUS_M = 10.0
-#: Default expected drift of the trajectory per metre travelled (1 %: good wheel / visual
-#: odometry; KITTI's odometry benchmark ranks methods at 0.5-2 % translation error).
-DRIFT_PER_M = 0.01
+#: Default expected drift of the trajectory per metre travelled (3 %: a hand-held
+#: Lidar-inertial odometry's; KITTI's odometry benchmark ranks vehicle methods at 0.5-2 %
+#: translation error). Too small, and revisits the odometry has drifted apart are missed (a
+#: simulated hall walked there and back, 1.5-2.3 % drift: 15 of 68 revisits had no candidate at
+#: 1 %); larger only adds candidates, and :data:`MAX_PER_SCAN` bounds them.
+DRIFT_PER_M = 0.03
 #: Default minimum gap between the two scans of a candidate, seconds (with stamps) or frames.
 MIN_GAP = 30.0
-#: Default most candidates kept per scan (the nearest by the trajectory).
-MAX_PER_SCAN = 2
+#: Default most candidates kept per scan (the nearest by the trajectory): a revisit whose
+#: nearest candidate is not trusted (a repeated structure leaves two answers) is often closed by
+#: the next one.
+MAX_PER_SCAN = 3
 
 
 class Candidate(NamedTuple):

@@ -330,10 +330,12 @@ def close_loops(scans: Sequence[Path], trajectory: Trajectory, output_dir: str |
     metrics.plot_trajectories(out / PLOT_FILE, curves, [(r["i"], r["j"]) for r in records
                                                         if r["trusted"]])
     summary["seconds"] = round(time.perf_counter() - t_start, 3)
-    per_scan = features["seconds"] / max(features["computed"], 1)
-    per_pair = reg_time["seconds"] / max(reg_time["computed"], 1)
-    summary["cost"] = {"seconds_per_scan": round(per_scan, 4),
-                       "seconds_per_candidate": round(per_pair, 4),
+    # per task computed in this run (None when every one came from the caches)
+    per_scan = (round(features["seconds"] / features["computed"], 4)
+                if features["computed"] else None)
+    per_pair = (round(reg_time["seconds"] / reg_time["computed"], 4)
+                if reg_time["computed"] else None)
+    summary["cost"] = {"seconds_per_scan": per_scan, "seconds_per_candidate": per_pair,
                        "candidates_per_scan": round(len(found) / n, 3)}
     (out / SUMMARY_FILE).write_text(json.dumps(summary, indent=1, default=float))
     return summary

@@ -246,6 +246,8 @@ WALKER_ODOMETRY = OdometryNoise(yaw_bias_deg_per_100m=(3.0, 6.0))
 CAR_SPACING_M = 3.0
 WALKER_SPACING_M = 1.5
 HALL_SPACING_M = 2.0
+#: A car in a parking garage: slower, a scan every 1.5 m of its ~120 m aisles.
+GARAGE_SPACING_M = 1.5
 
 DRIVES: dict[str, DrivePreset] = {
     "hdl64e_street": DrivePreset("hdl64e_street", "hdl64e", "street", CAR, THERE_BACK_AGAIN,
@@ -256,6 +258,13 @@ DRIVES: dict[str, DrivePreset] = {
                                   TWO_LAPS, WALKER_SPACING_M, WALKER_ODOMETRY),
     "os0_128_hall": DrivePreset("os0_128_hall", "os0_128", "indoor_hall", WALKER,
                                 THERE_BACK_ON_FOOT, HALL_SPACING_M, WALKER_ODOMETRY),
+    # a user's drives for weak fine-tuning (issue 30): the cells where the shipped weights are
+    # weakest on the per-sensor test sets (parking garages; the hand-held corridor)
+    **{f"{sensor}_garage": DrivePreset(f"{sensor}_garage", sensor, "parking_garage", CAR,
+                                       THERE_BACK_AGAIN, GARAGE_SPACING_M)
+       for sensor in ("vlp16", "hdl32e", "os1_64")},
+    "os0_128_corridor": DrivePreset("os0_128_corridor", "os0_128", "corridor", WALKER,
+                                    THERE_BACK_ON_FOOT, WALKER_SPACING_M, WALKER_ODOMETRY),
 }
 
 
