@@ -112,9 +112,11 @@ def main(argv):
           f"a positive; {s['cluster_pairs']} validation cluster pairs"
           + ("" if s["poses_written"] else " (positions only: no poses.txt, no clusters/)")
           + f" -> {FLAGS.out}" + (" (already written)" if s["finished_before"] else ""))
-    validate = " --set val_source=data --set val_skip_pairs=0" if s["cluster_pairs"] else ""
-    print(f"train: python -m experiments.train --dataset=oxford --data_dir={FLAGS.out} "
-          f"--workdir=RUN{validate}")
+    # the command line of experiments.train (its flags, so built from names rather than text)
+    train = [("dataset", "oxford"), ("data_dir", FLAGS.out), ("workdir", "RUN")]
+    if s["cluster_pairs"]:       # validation on the set's own cluster pairs (not a test set)
+        train += [("set", "val_source=data"), ("set", "val_skip_pairs=0")]
+    print("train: python -m experiments.train " + " ".join(f"--{k}={v}" for k, v in train))
 
 
 if __name__ == "__main__":

@@ -44,6 +44,9 @@ SUGGESTION_TARGETS = {
     "featnet_jax/sim/mixture.py": ("make_mixture",),                     # issue 19
     "featnet_jax/train_config.py": ("train",),
     "featnet_jax/train_loop.py": ("train",),
+    "featnet_jax/loop_closure/closure.py": ("loop_closure",),              # issue 29
+    "featnet_jax/loop_closure/engine.py": ("loop_closure",),
+    "featnet_jax/loop_closure/scan_cache.py": ("loop_closure",),
     "experiments/_cli.py": tuple(ENTRY_POINTS),
 }
 #: modules whose ``--names`` are not suggestions to a user

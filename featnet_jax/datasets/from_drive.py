@@ -93,6 +93,8 @@ DEFAULT_CLUSTER_PAIRS = 1000
 PAIR_ATTEMPTS = 200
 #: Bytes per row of a written cloud (float32 x y z nx ny nz).
 ROW_BYTES = 24
+#: Training clouds kept in memory while the cluster pairs are cut.
+CACHED_CLOUDS = 64
 
 
 # ------------------------------------------------------------------------ poses of the scans
@@ -116,7 +118,7 @@ def scan_poses(trajectory: Trajectory, num_scans: int, times: np.ndarray | None 
         if len(poses) != num_scans:
             raise UserError(f"{source} has {len(poses)} poses but there are {num_scans} scans; "
                             "give one pose per scan (in the scans' name order), or the scans' "
-                            "timestamps (--times) to interpolate the trajectory at them")
+                            "timestamps to interpolate the trajectory at them")
         return poses
     times = np.asarray(times, np.float64).ravel()
     if len(times) != num_scans:
@@ -258,7 +260,8 @@ def cluster_pairs(clouds: Sequence[np.ndarray], poses: np.ndarray, num_pairs: in
     its sensor. Pairs that cannot be drawn in :data:`PAIR_ATTEMPTS` tries are left out.
 
     Args:
-      clouds: the training clouds, ``(N_k, 6)`` in their sensor frames.
+      clouds: the training clouds, ``(N_k, 6)`` in their sensor frames (any sequence: a list,
+        or the written files read on demand).
       poses: ``(K, 4, 4)`` their poses, sensor -> world.
     """
     rng = np.random.default_rng([int(seed), 0x30])
@@ -331,17 +334,17 @@ def _check_out(out: Path, settings: dict) -> dict | None:
         except ValueError:
             old = None
         if old != settings:
-            diff = sorted(k for k in set(old or {}) | set(settings)
-                          if (old or {}).get(k) != settings.get(k)) if isinstance(old, dict) \
-                else ["unreadable"]
+            diff = (sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+                    if isinstance(old, dict) else ["unreadable"])
             raise UserError(f"{out} holds a training set made with other settings (differing: "
-                            f"{', '.join(diff)}; {path}); delete it or choose another --out")
+                            f"{', '.join(diff)}; {path}); delete it or choose another output "
+                            "folder")
         if (out / MARKER).is_file():
             return json.loads((out / MARKER).read_text())
         return None
     if out.is_dir() and any(out.iterdir()):
         raise UserError(f"{out} exists, is not empty and is not a training set of "
-                        "make_training_set; choose another --out")
+                        "make_training_set; choose another output folder")
     return None
 
 
@@ -354,8 +357,22 @@ def _read_scan(path: Path, cols: int | None) -> np.ndarray | None:
     return points
 
 
-def _load_cloud(path: Path) -> np.ndarray:
-    return np.fromfile(path, np.float32).reshape(-1, 6)
+class _Clouds:
+    """The written training clouds ``(N_k, 6)`` by index, read on demand with the last
+    :data:`CACHED_CLOUDS` kept (a long drive's clouds need not fit in memory)."""
+
+    def __init__(self, paths: list[Path]):
+        self.paths, self._cache = paths, {}
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        if k not in self._cache:
+            if len(self._cache) >= CACHED_CLOUDS:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[k] = np.fromfile(self.paths[k], np.float32).reshape(-1, 6)
+        return self._cache[k]
 
 
 def _valid_cloud(path: Path) -> bool:
@@ -485,9 +502,8 @@ def make_training_set(scans: Sequence[str | os.PathLike], trajectory: Trajectory
 
     labels = []
     if orientation and num_cluster_pairs and len(kept) > 1:
-        clouds = [_load_cloud(train_dir / rel) for rel in rels]
-        pairs = cluster_pairs(clouds, poses[kept], num_cluster_pairs, seed,
-                              min_points=MIN_CLUSTER_POINTS, max_range=crop_radius)
+        pairs = cluster_pairs(_Clouds([train_dir / rel for rel in rels]), poses[kept],
+                              num_cluster_pairs, seed, max_range=crop_radius)
         for k, (ca, cb, label) in enumerate(pairs):
             f0, f1 = cluster_file_names(k)
             write_bin(out / "clusters" / f0, ca)
