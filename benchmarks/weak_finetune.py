@@ -1,0 +1,109 @@
+"""Weak-only fine-tuning on "a user's drives" (issue 30 point 2), one sensor x scene cell.
+
+    python benchmarks/weak_finetune.py --drive=vlp16_garage --drive_seeds=110,111,112 \\
+        --test_seed=7 --pairs=40 --steps=600 --root=runs/weak_ft_vlp16_garage
+
+Steps (each skipped when its output exists, so a rerun goes on):
+
+1. the user's drives: ``make_drive --drive=D --seed=S`` for each seed (other layouts of the scene
+   kind, e.g. three garages), put side by side in one folder as one drive whose GPS positions
+   are offset ``DRIVE_OFFSET_M`` apart (drives in different parts of a town: the weak loss needs
+   negatives beyond 50 m); only the noisy GPS positions are used (``gps.csv``), no pose;
+2. ``make_training_set`` on it;
+3. ``train --init_from=default`` with the weak loss only, ``--steps`` steps (Adam, cosine from
+   ``--lr``), the last checkpoint taken (no exact pose used in selection either);
+4. held-out test pairs of the cell: ``make_sensor_tests --seed=T --pairs=P`` (other layouts);
+5. ``evaluate_sensors`` with the shipped default and with the fine-tuned weights (``--compare``:
+   McNemar on success, paired bootstrap on precision), and ``evaluate --dataset=example``
+   (the real Oxford pair, 30 trials) for both when ``../shared`` has it.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from featnet_jax.sim import drives  # noqa: E402
+
+#: GPS offset between the user's drives, metres (beyond the 50 m non-negative radius).
+DRIVE_OFFSET_M = 500.0
+EXAMPLE = ROOT.parent / "shared" / "data" / "3dfeatnet_example"
+
+
+def run(*args: str) -> None:
+    print("+", " ".join(args), flush=True)
+    subprocess.run([sys.executable, "-m", *args], check=True, cwd=ROOT)
+
+
+def combined_drive(name: str, seeds: list[int], data: Path) -> Path:
+    """The drives of ``seeds`` as one folder: ``velodyne/`` (links to each drive's scans) and
+    ``gps.csv`` (each drive's fixes, offset by ``DRIVE_OFFSET_M`` m in x per drive)."""
+    out = data / f"{name}_user_{'_'.join(map(str, seeds))}"
+    if (out / "gps.csv").exists():
+        return out
+    (out / "velodyne").mkdir(parents=True, exist_ok=True)
+    rows, k = [], 0
+    for d, seed in enumerate(seeds):
+        src = data / f"{name}_{seed}"
+        run("experiments.make_drive", f"--drive={name}", f"--seed={seed}", f"--out={src}")
+        gps = np.loadtxt(src / drives.GPS_FILE, delimiter=",", skiprows=1, ndmin=2)
+        for i, scan in enumerate(sorted((src / drives.SCAN_DIR).glob("*.bin"))):
+            link = out / "velodyne" / f"{k:06d}.bin"
+            if not link.exists():
+                os.symlink(scan.resolve(), link)
+            t, x, y, z = gps[i]
+            rows.append(f"{t + d * 1e6:.3f},{x + d * DRIVE_OFFSET_M:.4f},{y:.4f},{z:.4f}")
+            k += 1
+    (out / "gps.csv").write_text("timestamp,x,y,z\n" + "\n".join(rows) + "\n")
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--drive", default="vlp16_garage")
+    ap.add_argument("--drive_seeds", default="110,111,112")
+    ap.add_argument("--test_seed", type=int, default=7)
+    ap.add_argument("--pairs", type=int, default=40)
+    ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--root", default=None)
+    ap.add_argument("--data", default="data/drives")
+    a = ap.parse_args()
+    preset = drives.DRIVES[a.drive]
+    root = Path(a.root or f"runs/weak_ft_{a.drive}")
+    data = Path(a.data)
+    user = combined_drive(a.drive, [int(s) for s in a.drive_seeds.split(",")], data)
+    train_set = root / "training_set"
+    run("experiments.make_training_set", f"--scans={user / 'velodyne'}",
+        f"--poses={user / 'gps.csv'}", f"--out={train_set}")
+    workdir = root / "train"
+    run("experiments.train", "--dataset=oxford", f"--data_dir={train_set}", f"--workdir={workdir}",
+        "--init_from=default", "--set", "loss=weak", "--set", f"full_steps={a.steps}",
+        "--set", f"optimizer.lr={a.lr}", "--set", "optimizer.schedule=cosine",
+        "--set", "model.num_clusters=256", "--set", f"checkpoint_every_steps={min(200, a.steps)}")
+    run("experiments.export_weights", f"--workdir={workdir}", f"--out={root / 'weights'}",
+        "--which=latest", "--overwrite")
+    tests = Path("data") / f"sensor_tests_s{a.test_seed}"
+    run("experiments.make_sensor_tests", f"--out={tests}", f"--pairs={a.pairs}",
+        f"--seed={a.test_seed}", f"--sensors={preset.sensor}", f"--scenes={preset.scene}")
+    run("experiments.evaluate_sensors", f"--data_dir={tests}", f"--output_dir={root / 'eval_default'}",
+        "--methods=ours,iss_fpfh", f"--sensors={preset.sensor}", f"--scenes={preset.scene}")
+    run("experiments.evaluate_sensors", f"--data_dir={tests}", f"--output_dir={root / 'eval_weak_ft'}",
+        "--methods=ours", f"--checkpoint={root / 'weights'}", f"--sensors={preset.sensor}",
+        f"--scenes={preset.scene}", f"--compare={root / 'eval_default'}")
+    if EXAMPLE.exists():
+        for name, extra in (("example_default", []),
+                            ("example_weak_ft", [f"--checkpoint={root / 'weights'}"])):
+            run("experiments.evaluate", "--dataset=example", f"--data_dir={EXAMPLE}",
+                f"--output_dir={root / name}", "--methods=ours", "--trials=30", *extra)
+
+
+if __name__ == "__main__":
+    main()
