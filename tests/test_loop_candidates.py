@@ -123,3 +123,29 @@ def test_scan_cache_refuses_other_settings_and_bad_files(tmp_path):
     bad.write_bytes(b"not a zip")
     with pytest.raises(UserError, match="000000.npz: not a readable feature cache file"):
         scan_cache.load(bad)
+
+
+def _edge(odometry, i, j, shift=(0.0, 0.0, 0.0)):
+    """The true edge ``inv(P_i) P_j`` of a trajectory, its translation moved by ``shift`` m."""
+    T = np.linalg.inv(odometry[i]) @ odometry[j]
+    T[:3, 3] += shift
+    return (i, j, T)
+
+
+def test_consistency_refuses_the_edges_most_neighbours_disagree_with():
+    from featnet_jax.loop_closure import consistency
+    poses = np.tile(np.eye(4), (40, 1, 1))
+    poses[:20, 0, 3] = np.arange(20) * 3.0           # there
+    poses[20:, 0, 3] = (39 - np.arange(20, 40)) * 3.0   # and back
+    poses[20:, :3, :3] = np.diag([-1.0, -1.0, 1.0])
+    right = [_edge(poses, i, 39 - i) for i in range(25, 33)]
+    wrong = [_edge(poses, i, 39 - i - 2, shift=(5.0, 0.0, 0.0)) for i in (28, 29, 30)]
+    votes = consistency.votes(right + wrong, poses)
+    assert [v.refused for v in votes] == [False] * len(right) + [True] * len(wrong)
+    assert all(v.agree >= 4 for v in votes[:len(right)])
+    assert consistency.disagreement(right[0], right[1], poses) == pytest.approx((0.0, 0.0),
+                                                                              abs=1e-9)
+    d_m, _ = consistency.disagreement(right[3], wrong[0], poses)
+    assert d_m == pytest.approx(5.0, abs=1e-6)
+    # an isolated edge has no neighbours to refuse it
+    assert consistency.votes([wrong[0]], poses) == [consistency.Vote(0, 0)]

@@ -11,6 +11,9 @@ trusted registrations only, a pose graph, the corrected trajectory.
    trajectory's prior (:func:`~featnet_jax.loop_closure.tasks.register_pair`); every record,
    trusted or not, appended to ``OUT/loop_edges.jsonl`` as it is done (a rerun registers only
    the missing ones);
+   with orientations, each trusted edge is then voted on by the trusted edges near it
+   (:mod:`~featnet_jax.loop_closure.consistency`: refused when most of them disagree with it
+   through the odometry between them; an aliased answer repeated along a street);
 4. with orientations in the trajectory: the pose graph (:mod:`~featnet_jax.loop_closure.
    pose_graph`: odometry edges, the trusted loop edges under a robust kernel), optimised with
    GTSAM, written as ``OUT/graph.g2o`` and the trajectory in the input's format;
@@ -35,7 +38,7 @@ from featnet_jax.errors import UserError
 from featnet_jax.evaluation.metrics import SUCCESS_RRE, SUCCESS_RTE
 from featnet_jax.io import SUPPORTED_EXTENSIONS
 from featnet_jax.loop_closure import candidates as cand
-from featnet_jax.loop_closure import metrics, pose_graph, scan_cache
+from featnet_jax.loop_closure import consistency, metrics, pose_graph, scan_cache
 from featnet_jax.loop_closure.engine import run_tasks
 from featnet_jax.loop_closure.tasks import (ModelSpec, PairTask, PriorGate, ScanTask,
                                             describe_scan, model, register_pair)
@@ -200,6 +203,30 @@ def register_candidates(found: Sequence[cand.Candidate], trajectory: Trajectory,
             {"computed": len(tasks), "seconds": round(time.perf_counter() - t0, 3)})
 
 
+def check_consistency(records: Sequence[dict], odometry: np.ndarray) -> int:
+    """Stage 3b: the registration's verdict of each record (``registration_trusted`` /
+    ``registration_failure``, kept as registered) voted on by its nearby trusted edges
+    (:func:`~featnet_jax.loop_closure.consistency.votes` over ``odometry (N, 4, 4)``): each
+    record's ``trusted`` and ``failure`` become the final verdict, ``consistency`` the vote.
+    Returns the edges refused by the vote."""
+    for r in records:
+        r.setdefault("registration_trusted", r["trusted"])
+        r.setdefault("registration_failure", r["failure"])
+        r["trusted"], r["failure"] = r["registration_trusted"], r["registration_failure"]
+        r.pop("consistency", None)
+    kept = [r for r in records if r["trusted"]]
+    ballots = consistency.votes([(r["i"], r["j"], np.asarray(r["transform"])) for r in kept],
+                                odometry)
+    for r, v in zip(kept, ballots):
+        r["consistency"] = {"agree": v.agree, "disagree": v.disagree}
+        if v.refused:
+            r["trusted"] = False
+            r["failure"] = (f"disagrees with {v.disagree} of the {v.agree + v.disagree} trusted "
+                            f"loop edges within {consistency.WINDOW} frames (the odometry "
+                            "between them)")
+    return sum(v.refused for v in ballots)
+
+
 def loop_edges(records: Sequence[dict]) -> list[pose_graph.Edge]:
     """The trusted records as graph edges (``transform``: scan j into scan i's frame,
     :data:`LOOP_SIGMAS`)."""
@@ -282,12 +309,15 @@ def close_loops(scans: Sequence[Path], trajectory: Trajectory, output_dir: str |
                          s.drift_per_m, s.min_gap, s.max_per_scan)
     records, reg_time = register_candidates(found, trajectory, out / scan_cache.FEATURES_DIR,
                                             out / EDGES_FILE, spec, s, engine, client)
+    refused = check_consistency(records, trajectory.poses) if trajectory.orientation else 0
+    with open(out / EDGES_FILE, "w") as f:     # the records with their final verdict
+        f.writelines(json.dumps(r) + "\n" for r in records)
     loops = loop_edges(records)
     summary: dict[str, Any] = {
         "scans": n, "trajectory_format": trajectory.format,
         "orientation": trajectory.orientation, "engine": engine,
         "features": features, "candidates": len(found), "registrations": reg_time,
-        "trusted_loop_edges": len(loops),
+        "trusted_loop_edges": len(loops), "refused_by_consistency": refused,
         "settings": json.loads(json.dumps(dataclasses.asdict(s), default=str))}
     optimised = None
     if trajectory.orientation:
