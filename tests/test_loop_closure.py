@@ -152,3 +152,19 @@ def test_cli_gps_positions_only(tmp_path, drive_dir, local_run):
     s = json.loads((out / closure.SUMMARY_FILE).read_text())
     assert s["graph"] is None and s["features"]["computed"] == 0
     assert s["loop_edges"]["trusted_wrong"] == 0
+
+
+def test_cli_bad_scan_file_is_one_line(tmp_path, drive_dir):
+    """A scan whose byte count fits no column count stops the run with one line naming it."""
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    (scans / "000000.bin").write_bytes(b"\0" * 10)
+    shutil.copy(drive_dir / drives.SCAN_DIR / "000001.bin", scans / "000001.bin")
+    poses = tmp_path / "poses.txt"
+    poses.write_text("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 1 0 1 0 0 0 0 1 0\n")
+    r = _cli("--scans", str(scans), "--poses", str(poses), "--output_dir", str(tmp_path / "o"))
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr
+    last = r.stderr.strip().splitlines()[-1]    # after the progress bar's lines
+    assert last.startswith("error: ") and "000000.bin: byte count 10" in last, r.stderr
+    assert r.stderr.count("error: ") == 1, r.stderr

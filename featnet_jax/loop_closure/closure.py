@@ -163,17 +163,12 @@ def check_edge_settings(edges_path: Path, settings: dict[str, Any]) -> None:
     """Record ``settings`` beside ``edges_path`` (:data:`EDGES_SETTINGS_FILE`), or check that the
     edges already there were registered with the same ones (:class:`UserError` naming the
     first difference: delete the edges file to register them again, the features are kept)."""
-    path = edges_path.with_name(EDGES_SETTINGS_FILE)
-    if path.exists() and edges_path.exists():
-        old = json.loads(path.read_text())
-        if old != settings:
-            key = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))[0]
-            raise UserError(f"{edges_path}: loop edges registered with other settings ({key}: "
-                            f"{old.get(key)!r} there, {settings.get(key)!r} now); delete that "
-                            "file to register them again (the cached features are kept), or "
-                            "use another --output_dir")
-        return
-    path.write_text(json.dumps(settings, indent=1))
+    diff = scan_cache.settings_difference(edges_path.with_name(EDGES_SETTINGS_FILE), settings,
+                                          overwrite=not edges_path.exists())
+    if diff:
+        raise UserError(f"{edges_path}: loop edges registered with other settings ({diff}); "
+                        "delete that file to register them again (the cached features are "
+                        "kept), or use another --output_dir")
 
 
 def register_candidates(found: Sequence[cand.Candidate], trajectory: Trajectory, cache_dir: Path,

@@ -62,11 +62,17 @@ def votes(edges: Sequence[tuple[int, int, np.ndarray]], odometry: np.ndarray,
     """One :class:`Vote` per edge ``(i, j, T (4, 4))``: its neighbours (the other edges with
     both indices within ``window`` frames) that agree within ``tolerance_m`` / ``tolerance_deg``
     (:func:`disagreement`) and those that do not."""
+    by_scan: dict[int, list[int]] = {}     # edges by their scan i: only neighbours are compared
+    for k, e in enumerate(edges):
+        by_scan.setdefault(int(e[0]), []).append(k)
     out = []
     for k, e in enumerate(edges):
         agree = disagree = 0
-        for m, f in enumerate(edges):
-            if m == k or abs(e[0] - f[0]) > window or abs(e[1] - f[1]) > window:
+        near = (m for i in range(int(e[0]) - window, int(e[0]) + window + 1)
+                for m in by_scan.get(i, ()))
+        for m in near:
+            f = edges[m]
+            if m == k or abs(e[1] - f[1]) > window:
                 continue
             d_m, d_deg = disagreement(e, f, odometry)
             if d_m <= tolerance_m and d_deg <= tolerance_deg:

@@ -35,24 +35,33 @@ def scan_file(cache_dir: str | os.PathLike, index: int) -> Path:
     return Path(cache_dir) / f"{index:06d}.npz"
 
 
-def check_settings(cache_dir: str | os.PathLike, settings: dict[str, Any]) -> None:
-    """Write ``settings`` (JSON-able) as the cache's settings, or check that an existing cache
-    was made with the same ones; :class:`UserError` naming the first difference otherwise."""
-    cache_dir = Path(cache_dir)
-    path = cache_dir / SETTINGS_FILE
-    settings = json.loads(json.dumps({"version": VERSION, **settings}))
-    if path.exists():
+def settings_difference(path: str | os.PathLike, settings: dict[str, Any],
+                        overwrite: bool = False) -> str | None:
+    """Record ``settings`` (JSON-able) in ``path`` when it is absent (or ``overwrite``), else
+    compare them with those there: None when the same, otherwise the first differing key as
+    ``"key: OLD there, NEW now"``. Written atomically."""
+    path = Path(path)
+    settings = json.loads(json.dumps(settings))
+    if path.exists() and not overwrite:
         old = json.loads(path.read_text())
-        if old != settings:
-            diff = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
-            raise UserError(f"{cache_dir}: features cached with other settings ({', '.join(diff)}"
-                            f": {old.get(diff[0])!r} there, {settings.get(diff[0])!r} now); use "
-                            "another --output_dir or delete that folder")
-        return
-    cache_dir.mkdir(parents=True, exist_ok=True)
+        if old == settings:
+            return None
+        key = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))[0]
+        return f"{key}: {old.get(key)!r} there, {settings.get(key)!r} now"
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(settings, indent=1))
     os.replace(tmp, path)
+    return None
+
+
+def check_settings(cache_dir: str | os.PathLike, settings: dict[str, Any]) -> None:
+    """Write ``settings`` (JSON-able) as the cache's settings, or check that an existing cache
+    was made with the same ones; :class:`UserError` naming the first difference otherwise."""
+    diff = settings_difference(Path(cache_dir) / SETTINGS_FILE, {"version": VERSION, **settings})
+    if diff:
+        raise UserError(f"{cache_dir}: features cached with other settings ({diff}); use "
+                        "another --output_dir or delete that folder")
 
 
 def save(path: str | os.PathLike, described: Described) -> None:
