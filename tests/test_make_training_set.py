@@ -184,7 +184,12 @@ def test_bad_inputs_are_one_line_errors(drive_dir, tmp_path):
     short = tmp_path / "short.csv"
     short.write_text("\n".join(lines[:-1]) + "\n")                  # one fix fewer than scans
     (tmp_path / "empty").mkdir()
+    truncated = tmp_path / "truncated"
+    shutil.copytree(drive_dir / "velodyne", truncated)
+    (truncated / "000000.bin").write_bytes(b"\0" * 10)            # fits no column count
     cases = [
+        ((f"--scans={truncated}", f"--poses={drive_dir / 'gps.csv'}", f"--out={tmp_path / 'e'}"),
+         "000000.bin: byte count 10"),
         ((f"--scans={drive_dir / 'velodyne'}", f"--poses={short}", f"--out={tmp_path / 'a'}"),
          f"has {NUM_SCANS - 1} poses but there are {NUM_SCANS} scans"),
         ((f"--scans={tmp_path / 'empty'}", f"--poses={drive_dir / 'gps.csv'}",
