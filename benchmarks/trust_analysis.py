@@ -194,18 +194,20 @@ def fit(p: Problem, names, start: dict[str, float], rounds: int = 4):
 #: which depends on how a scan was cropped and how far apart the scans are as much as on
 #: whether the answer is right (the real Oxford example pair, registered correctly, reads
 #: 0.800; the simulated cells' correct pairs range over 0.5-1.0).
-RULE_CANDIDATES = [n for n in NAMES if n != "fitness"]
+RULE_CANDIDATES = [n for n in NAMES if n != "fitness" and n not in acc.FREE_SPACE_STATISTICS]
+#: ... and with both viewpoints known (the free-space statistics).
+RULE_CANDIDATES_VIEWPOINTS = [n for n in NAMES if n != "fitness"]
 #: Statistics a rule may combine with ``inlier_excess`` (the guard against other places), at
 #: most :data:`MAX_EXTRA` of them, chosen by cross-validation within the calibration set.
 MAX_EXTRA = 3
 
 
-def choose_rule(p: Problem, records: list[dict]) -> tuple[dict, list[str]]:
+def choose_rule(p: Problem, records: list[dict], candidates=None) -> tuple[dict, list[str]]:
     """The statistics of the rule, by two-fold cross-validation inside the calibration set
     (folds by layout: the parity of the source cloud's pair), then their thresholds fitted on
     all of it. Returns ``(signed thresholds, report lines)``."""
     fold = np.asarray([(r["src"][1] // 2) % 2 for r in records])
-    others = [n for n in RULE_CANDIDATES if n != "inlier_excess"]
+    others = [n for n in (candidates or RULE_CANDIDATES) if n != "inlier_excess"]
     scored = []
     for k in range(MAX_EXTRA + 1):
         for extra in itertools.combinations(others, k):
@@ -225,55 +227,20 @@ def choose_rule(p: Problem, records: list[dict]) -> tuple[dict, list[str]]:
     return th, lines
 
 
-@dataclasses.dataclass(frozen=True)
-class TrustScore:
-    """The alternative kind of rule compared (and not kept: see the cross-validation): a linear
-    score of the signed statistics (a logistic regression of "correct" against "wrong" answers):
-    ``bias + sum_i weight_i * clip((direction_i * value_i - mean_i) / scale_i, +-CLIP)``; an
-    answer is trusted when the score reaches ``threshold``.
-
-    Attributes:
-      names: the statistics. mean, scale: their standardisation (signed values, calibration
-        set). weights, bias: the regression. threshold: the calibrated cut.
-    """
-
-    names: tuple[str, ...]
-    mean: tuple[float, ...]
-    scale: tuple[float, ...]
-    weights: tuple[float, ...]
-    bias: float
-    threshold: float
-
-    #: Standardised values are clipped to this many scales (an ICP that diverged 300 m away
-    #: or 500 inliers weigh as much as a clear case, no more).
-    CLIP = 4.0
-
-    def contributions(self, evidence: acc.TrustEvidence) -> dict[str, float]:
-        """Each statistic's term of the score (``weight * clipped standardised value``)."""
-        out = {}
-        for n, m, sc, w in zip(self.names, self.mean, self.scale, self.weights):
-            z = (acc.TRUST_STATISTICS[n] * evidence.statistic(n) - m) / sc
-            out[n] = w * float(np.clip(z, -self.CLIP, self.CLIP))
-        return out
-
-    def value(self, evidence: acc.TrustEvidence) -> float:
-        """The score of ``evidence`` (log-odds that the answer is correct, as calibrated)."""
-        return self.bias + sum(self.contributions(evidence).values())
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+TrustScore = acc.TrustScore
 
 
 #: Ridge penalty of the logistic regression (on standardised statistics).
 RIDGE = 1e-2
 
 
-def fit_score(p: Problem, guard: dict[str, float]) -> TrustScore:
+def fit_score(p: Problem, guard: dict[str, float], candidates=None) -> TrustScore:
     """Logistic regression of correct (1) against wrong (0) answers on the signed statistics of
     the pairs passing ``guard`` (signed thresholds), Newton's method with a small ridge; its
     threshold from :func:`choose_threshold`."""
     keep = accepted(p.stats, guard)
-    cols = [NAMES.index(n) for n in RULE_CANDIDATES]
+    candidates = list(candidates or RULE_CANDIDATES)
+    cols = [NAMES.index(n) for n in candidates]
     X, y = p.stats[keep][:, cols], p.correct[keep].astype(float)
     mean, scale = X.mean(0), X.std(0) + 1e-9
     Z = np.c_[np.clip((X - mean) / scale, -TrustScore.CLIP, TrustScore.CLIP),
@@ -287,7 +254,7 @@ def fit_score(p: Problem, guard: dict[str, float]) -> TrustScore:
         w -= step
         if np.max(np.abs(step)) < 1e-8:
             break
-    score = TrustScore(tuple(RULE_CANDIDATES), tuple(map(float, mean)),
+    score = TrustScore(tuple(candidates), tuple(map(float, mean)),
                            tuple(map(float, scale)),
                            tuple(map(float, w[:-1])), float(w[-1]), 0.0)
     return dataclasses.replace(score, threshold=choose_threshold(p, guard, score))
@@ -325,7 +292,7 @@ def score_accepted(stats: np.ndarray, guard: dict[str, float], score: TrustScore
 
 
 def cross_validate(p: Problem, records: list[dict], guard: dict[str, float],
-                   conj_names: list[str]) -> list[str]:
+                   conj_names: list[str], candidates=None) -> list[str]:
     """Both kinds of rule fitted on one fold of the calibration set (by layout) and scored on
     the other: correct and wrong answers trusted."""
     fold = np.asarray([(r["src"][1] // 2) % 2 for r in records])
@@ -339,7 +306,7 @@ def cross_validate(p: Problem, records: list[dict], guard: dict[str, float],
                 th, _ = fit(tr, conj_names, {"inlier_excess": 16.0})
                 ok = accepted(te.stats, th)
             else:
-                sc = fit_score(tr, guard)
+                sc = fit_score(tr, guard, candidates)
                 ok = score_accepted(te.stats, guard, sc)
             row.append(f"{ok[te.correct].mean():.1%} / {ok[te.wrong].mean():.2%}")
         label = ("bounds on " + " + ".join(conj_names) if name == "bounds"
@@ -369,6 +336,9 @@ def analyse(args) -> None:
     ``register --icp``'s answers. The last line is both rules as JSON."""
     cal, val = load(args.calibration, args.cache_dir), load(args.validation, args.cache_dir)
     lines = []
+    if getattr(args, "viewpoints_only", False):
+        cal, val = ([r for r in rs if "free_space_icp" in r] for rs in (cal, val))
+        lines.append("pairs with both viewpoints only (free-space statistics known)")
     sc, lc, rc = labelled(cal, "ransac")
     n_cls = {c: int(np.sum(lc == c)) for c in ("correct", "aliased", "non_overlapping")}
     lines.append(f"calibration set: {len(rc)} pairs {n_cls}; validation set: {len(val)} pairs")
@@ -380,19 +350,29 @@ def analyse(args) -> None:
                      f"non-overlapping {auc(pos, sc[lc == 'non_overlapping', k]):.3f}   "
                      f"correct median {acc.TRUST_STATISTICS[n] * np.median(pos):.3g}")
     problem = Problem(sc, lc, rc)
-    th, chosen = choose_rule(problem, rc)
+    viewpoints = getattr(args, "viewpoints_only", False)
+    candidates = RULE_CANDIDATES_VIEWPOINTS if viewpoints else RULE_CANDIDATES
+    th, chosen = choose_rule(problem, rc, candidates)
     lines += chosen
     bounds = signed(th)
     lines.append(f"\nbounds fitted on the calibration set: {json.dumps(bounds)}")
     guard = signed(GUARD)
-    score = fit_score(problem, guard)
+    score = fit_score(problem, guard, candidates)
     lines.append(f"guard {json.dumps(GUARD)} + score fitted on the calibration set: "
                  f"{json.dumps(score.to_dict())}")
-    lines += cross_validate(problem, rc, guard, list(th))
-    shipped = signed(acc.TRUST_RULE)
+    lines += cross_validate(problem, rc, guard, list(th), candidates)
+    shipped_rule = acc.TRUST_RULE_VIEWPOINTS if viewpoints else acc.TRUST_RULE
+    shipped_name = ("shipped (acceptance.TRUST_RULE_VIEWPOINTS)" if viewpoints
+                    else "shipped (acceptance.TRUST_RULE)")
+    if isinstance(shipped_rule, acc.ScoredRule):
+        def shipped_ok(st, r=shipped_rule):
+            return score_accepted(st, signed(r.guard), r.score)
+    else:
+        def shipped_ok(st, r=shipped_rule):
+            return accepted(st, signed(r))
     rules = {"old rule (inlier_excess >= 16)": lambda st: accepted(st, guard),
              "bounds": lambda st: accepted(st, th),
-             "shipped (acceptance.TRUST_RULE)": lambda st: accepted(st, shipped),
+             shipped_name: shipped_ok,
              "guard + score": lambda st: score_accepted(st, guard, score)}
     lines += table("calibration set, pooled", {k: figures(f(sc), lc, rc)["all"]
                                                for k, f in rules.items()})
@@ -401,7 +381,7 @@ def analyse(args) -> None:
         answer = "register's answer (RANSAC)" if mode == "ransac" else "register --icp's answer"
         lines.append(f"\n===== validation set, {answer} =====")
         lines += table("pooled", {k: figures(f(sv), lv, rv)["all"] for k, f in rules.items()})
-        for name in ("shipped (acceptance.TRUST_RULE)",):
+        for name in (shipped_name,):
             ok = rules[name](sv)
             for title, key in (("per scene kind", lambda r: r["scene"]),
                                ("per sensor", lambda r: r["sensor"]),

@@ -49,6 +49,7 @@ from featnet_jax.config import RansacConfig, inference_config  # noqa: E402
 from featnet_jax.datasets.oxford import read_groundtruths  # noqa: E402
 from featnet_jax.evaluation.metrics import is_success  # noqa: E402
 from featnet_jax.features import Features  # noqa: E402
+from featnet_jax.free_space import free_space_check  # noqa: E402
 from featnet_jax.geometry import rre_deg, rte  # noqa: E402
 from featnet_jax.pipeline import estimate, extract_features  # noqa: E402
 from featnet_jax.preparation import Preparation, load_points, prepare  # noqa: E402
@@ -103,9 +104,25 @@ class CloudCache:
         return out
 
 
+def read_viewpoints(path: str) -> dict[int, np.ndarray]:
+    """``test_models/viewpoints.txt`` (``idx x y z`` per line) as ``{idx: (3,)}``; ``{}`` when
+    the file is absent (push-broom cells, sets made before it was written)."""
+    if not os.path.isfile(path):
+        return {}
+    out = {}
+    for line in Path(path).read_text().split("\n"):
+        if line.strip():
+            i, x, y, z = line.split()
+            out[int(i)] = np.array([float(x), float(y), float(z)])
+    return out
+
+
 def pair_record(cache: CloudCache, src: tuple[str, int], tgt: tuple[str, int],
-                T_gt: np.ndarray | None, rcfg: RansacConfig) -> dict:
-    """Everything ``register`` would decide ``src`` -> ``tgt`` by, and the truth."""
+                T_gt: np.ndarray | None, rcfg: RansacConfig,
+                viewpoints: dict | None = None) -> dict:
+    """Everything ``register`` would decide ``src`` -> ``tgt`` by, and the truth.
+    ``viewpoints``: ``{(cell, idx): (3,)}`` sensor positions; with both of the pair's, the
+    free-space check of RANSAC's, ICP's and the distinct mode's transforms is recorded."""
     p_src, f_src = cache.get(*src)
     p_tgt, f_tgt = cache.get(*tgt)
     key = jax.random.PRNGKey(0)
@@ -125,7 +142,16 @@ def pair_record(cache: CloudCache, src: tuple[str, int], tgt: tuple[str, int],
            "second_shift_deg": rre_deg(v.second_transform, T_r),
            **{k: val for k, val in v._asdict().items()
               if k not in ("second_transform", "icp_transform", "timing_s")},
-           "timing_s": {"ransac": t1 - t0, "null": t2 - t1, **v.timing_s}}
+           "timing_s": {"ransac": t1 - t0, "null": t2 - t1, **v.timing_s},
+           "transform_ransac": T_r.tolist(), "transform_icp": v.icp_transform.tolist(),
+           "transform_second": np.asarray(v.second_transform).tolist()}
+    vs, vt = (viewpoints or {}).get(tuple(src)), (viewpoints or {}).get(tuple(tgt))
+    if vs is not None and vt is not None:
+        t3 = time.perf_counter()
+        for name, T in (("ransac", T_r), ("icp", v.icp_transform), ("second", v.second_transform)):
+            fs = free_space_check(p_src, vs, p_tgt, vt, T)
+            rec[f"free_space_{name}"] = fs._asdict()
+        rec["timing_s"]["free_space"] = (time.perf_counter() - t3) / 3
     if T_gt is not None:
         rec.update(rte_ransac=rte(T_r, T_gt), rre_ransac=rre_deg(T_r, T_gt),
                    rte_icp=rte(v.icp_transform, T_gt), rre_icp=rre_deg(v.icp_transform, T_gt))
@@ -140,14 +166,16 @@ def collect(args) -> None:
     config = inference_config(config, detector_nsample=args.detector_nsample,
                               detector_stride=args.detector_stride)
     rcfg = RansacConfig()
-    tag = f"{Path(args.data_dir).name}_{args.weights or 'default'}_s{config.detector_stride}" \
-          f"n{config.detector_nsample}"
+    tag = f"{args.cache_tag or Path(args.data_dir).name}_{args.weights or 'default'}_s" \
+          f"{config.detector_stride}n{config.detector_nsample}"
     cache = CloudCache(args.data_dir, args.cache_dir, variables, config, tag)
     cells = cells_of(args.data_dir)
     if not cells:
         sys.exit(f"error: {args.data_dir}: no finished cell (make_sensor_tests writes them)")
     gts = {c: read_groundtruths(os.path.join(args.data_dir, c, "test_models",
                                              "groundtruths.txt")) for c in cells}
+    viewpoints = {(c, i): v for c in cells for i, v in read_viewpoints(
+        os.path.join(args.data_dir, c, "test_models", "viewpoints.txt")).items()}
     rng = np.random.default_rng(args.seed)
     jobs = []   # (class, src, tgt, T_gt)
     for c in cells:
@@ -180,7 +208,7 @@ def collect(args) -> None:
         for k, (cls, s, t, T) in enumerate(jobs):
             if (cls, s, t) in done:
                 continue
-            rec = pair_record(cache, s, t, T, rcfg)
+            rec = pair_record(cache, s, t, T, rcfg, viewpoints)
             cell = s[0]
             rec.update({"class": cls, "cell": cell, "sensor": cell.split("/")[0],
                         "scene": cell.split("/")[1], "set": Path(args.data_dir).name,
@@ -201,6 +229,8 @@ def main(argv=None) -> None:
     c.add_argument("--data_dir", required=True, help="a make_sensor_tests output folder")
     c.add_argument("--out", required=True, help="JSON lines file (appended; resumable)")
     c.add_argument("--cache_dir", required=True, help="prepared clouds and features per cloud")
+    c.add_argument("--cache_tag", default=None, help="name of the set in --cache_dir (default: "
+                   "--data_dir's folder name): the same clouds regenerated elsewhere reuse it")
     c.add_argument("--checkpoint", default=None)
     c.add_argument("--weights", default=None, help="shipped weights by name: "
                    + ", ".join(available_weights()))
@@ -213,6 +243,8 @@ def main(argv=None) -> None:
     a.add_argument("--calibration", required=True, nargs="+")
     a.add_argument("--validation", required=True, nargs="+")
     a.add_argument("--markdown", default=None)
+    a.add_argument("--viewpoints_only", action="store_true", help="only pairs whose two "
+                   "clouds have viewpoints (the free-space statistics known)")
     a.add_argument("--cache_dir", default=None, help="collect's --cache_dir (records made "
                    "before keypoint_spread was recorded get it from there)")
     args = ap.parse_args(argv)

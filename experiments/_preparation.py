@@ -7,8 +7,8 @@ from absl import flags
 
 from featnet_jax.errors import UserError
 from featnet_jax.levelling import MAX_TILT_DEG, parse_vector
-from featnet_jax.preparation import (AUTO_MIN_TILT_DEG, LEVEL_MODES, MAX_POINTS, VOXEL_SIZE,
-                                     Preparation, PreparedCloud)
+from featnet_jax.preparation import (AUTO_MIN_TILT_DEG, LEVEL_MODES, MAX_POINTS,
+                                     VIEWPOINT_MODES, VOXEL_SIZE, Preparation, PreparedCloud)
 
 
 def define_preparation_flags() -> None:
@@ -32,6 +32,11 @@ def define_preparation_flags() -> None:
                         "accelerometer at rest reads the opposite): levels the cloud by it "
                         "instead of by its ground plane (with --level=auto). register: the "
                         "source's, and the target's unless --gravity_tgt.")
+    flags.DEFINE_string("viewpoint", "auto", f"Where each cloud's sensor stood, for the "
+                        f"free-space check of the trust rule, one of {'|'.join(VIEWPOINT_MODES)} "
+                        f"or x,y,z metres in the cloud's frame: 'auto' takes the frame's origin "
+                        f"when the cloud looks like one scan seen from it (a raw scan), "
+                        f"'origin' always, 'none' never (an accumulated map).")
 
 
 def preparation_from_flags(gravity_flag: str = "gravity") -> Preparation:
@@ -46,7 +51,17 @@ def preparation_from_flags(gravity_flag: str = "gravity") -> Preparation:
     if gravity is not None and f.level != "auto":
         raise UserError(f"--{name} levels the clouds by the given vector, --level={f.level} "
                         f"says otherwise: pass one of them")
-    return Preparation(f.max_range, f.voxel_size, f.num_points, f.level, gravity)
+    viewpoint = f.viewpoint
+    if viewpoint not in VIEWPOINT_MODES:
+        parts = [v.strip() for v in str(viewpoint).split(",")]
+        try:
+            viewpoint = tuple(float(v) for v in parts)
+        except ValueError:
+            viewpoint = ()
+        if len(viewpoint) != 3:
+            raise UserError(f"--viewpoint={f.viewpoint!r}: one of {', '.join(VIEWPOINT_MODES)} "
+                            "or three numbers x,y,z (metres, the cloud's frame)")
+    return Preparation(f.max_range, f.voxel_size, f.num_points, f.level, gravity, viewpoint)
 
 
 _STEP_NAMES = {"input": "points", "range_crop": "in range", "voxel_grid": "after VoxelGrid",

@@ -36,6 +36,8 @@ other places of one layout grid. :class:`TrustEvidence` adds the checks of
 """
 from __future__ import annotations
 
+import dataclasses
+import math
 from typing import NamedTuple
 
 #: The statistic of :class:`Evidence` the rule thresholds (a field name): RANSAC inliers beyond
@@ -130,7 +132,11 @@ TRUST_STATISTICS: dict[str, int] = {
     "fitness_gain": -1,      # ICP's fitness minus RANSAC's: RANSAC's estimate was off
     "icp_shift_m": -1,       # how far the dense clouds' ICP moved RANSAC's estimate, metres
     "icp_shift_deg": -1,     # ... and degrees
+    "free_space": -1,        # share of points in space the other sensor saw through (viewpoints)
+    "free_space_lead": +1,   # ... of the best distinct mode minus the answer's
 }
+#: The statistics known only when both clouds' viewpoints are (a raw scan's own origin).
+FREE_SPACE_STATISTICS = ("free_space", "free_space_lead")
 
 
 class TrustEvidence(NamedTuple):
@@ -147,6 +153,9 @@ class TrustEvidence(NamedTuple):
       keypoint_spread: metres, the same of all valid source keypoints.
       fitness_ransac, fitness_icp: dense overlap under RANSAC's and ICP's transform.
       icp_shift_m, icp_shift_deg: how far ICP moved RANSAC's estimate.
+      free_space: :func:`featnet_jax.free_space.free_space_check`'s ``violation`` under the
+        dense check's ICP transform (the answer refined): NaN when a viewpoint is unknown.
+      free_space_second: the same under the best distinct mode's transform (NaN likewise).
     """
 
     answer: str
@@ -160,6 +169,8 @@ class TrustEvidence(NamedTuple):
     fitness_icp: float
     icp_shift_m: float
     icp_shift_deg: float
+    free_space: float = float("nan")
+    free_space_second: float = float("nan")
 
     def statistic(self, name: str) -> float:
         """The value of the statistic ``name`` of :data:`TRUST_STATISTICS`."""
@@ -175,6 +186,8 @@ class TrustEvidence(NamedTuple):
             return self.fitness_icp
         if name == "fitness_gain":
             return self.fitness_icp - self.fitness_ransac
+        if name == "free_space_lead":
+            return self.free_space_second - self.free_space
         return float(getattr(self, name))
 
 
@@ -193,22 +206,26 @@ def trust_evidence(num_inliers: int, num_matches: int, null_inliers: int, verifi
     v = verification
     return _evidence(answer, num_inliers, v.icp_inliers, num_matches, null_inliers,
                      v.second_inliers, v.inlier_spread, v.keypoint_spread, v.fitness_ransac,
-                     v.fitness_icp, v.icp_shift_m, v.icp_shift_deg)
+                     v.fitness_icp, v.icp_shift_m, v.icp_shift_deg, v.free_space_icp,
+                     v.free_space_second)
 
 
 def _evidence(answer, num_inliers, icp_inliers, num_matches, null_inliers, second_inliers,
               inlier_spread, keypoint_spread, fitness_ransac, fitness_icp, icp_shift_m,
-              icp_shift_deg) -> TrustEvidence:
-    """The one place an answer's evidence is assembled. ICP's answer is judged as ICP's own
-    fixed point: its keypoint support (``icp_inliers``), no move and no fitness gain (how far
-    ICP moved RANSAC's estimate says that RANSAC's answer was off, not that ICP's is)."""
+              icp_shift_deg, free_space=float("nan"), free_space_second=float("nan")
+              ) -> TrustEvidence:
+    """The one place an answer's evidence is assembled. ICP's answer is judged by its own
+    keypoint support (``icp_inliers``) and by everything else as measured: how far ICP moved
+    from RANSAC's estimate and how much dense fitness it gained (keypoints and dense clouds that
+    disagree speak against either answer: on the held-out cells of docs/trust_calibration.md,
+    ``register --icp`` under :data:`TRUST_RULE_VIEWPOINTS`, judging ICP's answer as its own
+    fixed point (no move) trusted 1.3 % of wrong answers, as measured 0.4 %)."""
     if answer == "icp":
-        num_inliers, fitness_ransac, icp_shift_m, icp_shift_deg = (
-            icp_inliers, fitness_icp, 0.0, 0.0)
+        num_inliers = icp_inliers
     return TrustEvidence(answer, int(num_inliers), int(num_matches), int(null_inliers),
                          int(second_inliers), float(inlier_spread), float(keypoint_spread),
                          float(fitness_ransac), float(fitness_icp), float(icp_shift_m),
-                         float(icp_shift_deg))
+                         float(icp_shift_deg), float(free_space), float(free_space_second))
 
 
 def evidence_of_record(record: dict, mode: str = "ransac") -> TrustEvidence:
@@ -216,10 +233,15 @@ def evidence_of_record(record: dict, mode: str = "ransac") -> TrustEvidence:
     answer of ``register`` (``mode="ransac"``) or of ``register --icp`` (``"icp"``)."""
     r = record
     answer = icp_answer(r["fitness_ransac"], r["fitness_icp"]) if mode == "icp" else "ransac"
+
+    def violation(key):
+        fs = r.get(key)
+        return max(fs["violation_src"], fs["violation_tgt"]) if fs else float("nan")
     return _evidence(answer, r["num_inliers"], r["icp_inliers"], r["num_matches"],
                      r["null_inliers"], r["second_inliers"], r["inlier_spread"],
                      r["keypoint_spread"], r["fitness_ransac"], r["fitness_icp"],
-                     r["icp_shift_m"], r["icp_shift_deg"])
+                     r["icp_shift_m"], r["icp_shift_deg"], violation("free_space_icp"),
+                     violation("free_space_second"))
 
 
 #: The trust rule: every bound must hold (``name: threshold``; the direction per
@@ -232,17 +254,103 @@ TRUST_RULE: dict[str, float] = {"inlier_excess": 16, "mode_ratio": 0.50, "spread
                                 "icp_shift_m": 0.82}
 
 
-def trust_failure(evidence: TrustEvidence, rule: dict[str, float] | None = None) -> str | None:
-    """Why ``evidence`` is not trusted under ``rule`` (default :data:`TRUST_RULE`), as one line
-    for the user naming the first bound that fails, or None when every bound holds."""
-    rule = TRUST_RULE if rule is None else rule
-    for name, t in rule.items():
+@dataclasses.dataclass(frozen=True)
+class TrustScore:
+    """A linear score of an answer's statistics (a logistic regression of correct against wrong
+    answers, fitted by ``benchmarks/trust_calibration.py analyse``):
+    ``bias + sum_i weight_i * clip((direction_i * value_i - mean_i) / scale_i, +-CLIP)``; an
+    answer is trusted when the score reaches ``threshold``.
+
+    Attributes:
+      names: the statistics (:data:`TRUST_STATISTICS`). mean, scale: their standardisation
+        (signed values, calibration set). weights, bias: the regression. threshold: the cut.
+    """
+
+    names: tuple[str, ...]
+    mean: tuple[float, ...]
+    scale: tuple[float, ...]
+    weights: tuple[float, ...]
+    bias: float
+    threshold: float
+
+    #: Standardised values are clipped to this many scales (an ICP that diverged 300 m away
+    #: or 500 inliers weigh as much as a clear case, no more).
+    CLIP = 4.0
+
+    def contributions(self, evidence: TrustEvidence) -> dict[str, float]:
+        """Each statistic's term of the score (``weight * clipped standardised value``)."""
+        out = {}
+        for n, m, sc, w in zip(self.names, self.mean, self.scale, self.weights):
+            z = (TRUST_STATISTICS[n] * evidence.statistic(n) - m) / sc
+            out[n] = w * min(max(z, -self.CLIP), self.CLIP)
+        return out
+
+    def value(self, evidence: TrustEvidence) -> float:
+        """The score of ``evidence`` (log-odds that the answer is correct, as calibrated)."""
+        return self.bias + sum(self.contributions(evidence).values())
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+class ScoredRule(NamedTuple):
+    """A trust rule of bounds that must all hold (``guard``, as :data:`TRUST_RULE`) and then a
+    :class:`TrustScore` that must reach its threshold."""
+
+    guard: dict[str, float]
+    score: TrustScore
+
+
+#: The trust rule when both viewpoints are known (raw scans in their sensor frames), so that the
+#: free-space statistics are: fitted by ``benchmarks/trust_calibration.py analyse
+#: --viewpoints_only`` on the seed-2 cells (docs/trust_calibration.md).
+TRUST_RULE_VIEWPOINTS: dict[str, float] | ScoredRule = ScoredRule(
+    {"inlier_excess": 16},
+    TrustScore(names=("inlier_excess", "mode_lead", "mode_ratio", "inlier_spread",
+                      "spread_share", "fitness_gain", "icp_shift_m", "icp_shift_deg",
+                      "free_space", "free_space_lead"),
+               mean=(35.38, 22.96, -0.5085, 6.255, 0.621, -0.01762, -0.9464, -2.594, -0.07476, 0.081),
+               scale=(23.35, 22.04, 0.2396, 3.337, 0.261, 0.03913, 1.149, 3.465, 0.06851, 0.123),
+               weights=(0.1564, -0.5044, 1.027, 1.339, 0.3742, 1.177, 1.931, 0.2546, 2.571, 1.51),
+               bias=-1.443, threshold=1.406))
+
+
+def rule_for(evidence: TrustEvidence) -> dict[str, float] | ScoredRule:
+    """The shipped rule that judges ``evidence``: :data:`TRUST_RULE_VIEWPOINTS` when its
+    free-space statistic is known, else :data:`TRUST_RULE`."""
+    return TRUST_RULE_VIEWPOINTS if math.isfinite(evidence.free_space) else TRUST_RULE
+
+
+def _bound_failure(evidence: TrustEvidence, bounds: dict[str, float]) -> str | None:
+    for name, t in bounds.items():
         v = evidence.statistic(name)
         if (v >= t) if TRUST_STATISTICS[name] > 0 else (v <= t):
             continue
         return _why(evidence, name, f"the calibrated rule needs {name} "
                     f"{'>=' if TRUST_STATISTICS[name] > 0 else '<='} {t:.3g}, here {v:.3g}")
     return None
+
+
+def trust_failure(evidence: TrustEvidence, rule: dict[str, float] | ScoredRule | None = None
+                  ) -> str | None:
+    """Why ``evidence`` is not trusted under ``rule`` (default :func:`rule_for`: the shipped
+    rule for what is known), as one line for the user naming the first bound that fails or,
+    for a score, the statistic that weighs most against the answer; None when trusted."""
+    rule = rule_for(evidence) if rule is None else rule
+    if isinstance(rule, dict):
+        return _bound_failure(evidence, rule)
+    failed = _bound_failure(evidence, rule.guard)
+    if failed is not None:
+        return failed
+    score = rule.score
+    value = score.value(evidence)
+    if value >= score.threshold:
+        return None
+    terms = score.contributions(evidence)
+    worst = min(terms, key=terms.get)
+    return _why(evidence, worst, f"the calibrated score of the evidence is {value:.2f}, it "
+                f"needs {score.threshold:.2f}; {worst} = {evidence.statistic(worst):.3g} weighs "
+                "most against it")
 
 
 def _why(e: TrustEvidence, name: str, bound: str) -> str:
@@ -262,7 +370,12 @@ def _why(e: TrustEvidence, name: str, bound: str) -> str:
     if name in ("icp_shift_m", "icp_shift_deg", "fitness_gain"):
         return (f"registration not trusted: ICP on the dense clouds moved the estimate by "
                 f"{e.icp_shift_m:.2f} m, {e.icp_shift_deg:.1f} deg, dense fitness "
-                f"{e.fitness_ransac:.3f} -> {e.fitness_icp:.3f} ({bound}): RANSAC's answer is "
-                "off" + ("; --icp judges ICP's answer instead" if e.answer == "ransac" else ""))
+                f"{e.fitness_ransac:.3f} -> {e.fitness_icp:.3f} ({bound}): the keypoints and "
+                "the dense clouds disagree" + (", RANSAC's answer is off" if e.answer == "ransac"
+                                               else " on the answer"))
+    if name in FREE_SPACE_STATISTICS:
+        return (f"registration not trusted: aligned so, {e.free_space:.1%} of the points lie in "
+                f"space the other sensor saw through ({bound}): the answer contradicts what the "
+                "sensors saw (repeated structure matched one period off, or other places)")
     return (f"registration not trusted: only {e.fitness_icp:.1%} of the source points lie within "
             f"1 m of the target once aligned ({bound}): the clouds barely overlap")

@@ -28,6 +28,7 @@ the package's one-call API (``featnet_jax.register``) enter the library here.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from typing import Any, NamedTuple
 
@@ -35,8 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from featnet_jax.acceptance import (TRUST_RULE, TRUST_STATISTICS, Evidence, TrustEvidence,
-                                    icp_answer, rejection_reason, trust_evidence, trust_failure)
+from featnet_jax.acceptance import (TRUST_STATISTICS, Evidence, TrustEvidence, icp_answer,
+                                    rejection_reason, rule_for, trust_evidence, trust_failure)
 from featnet_jax.compilation_cache import Compilation, watch_compilation
 from featnet_jax.config import MIN_KEYPOINTS, FeatNetConfig, RansacConfig
 from featnet_jax.features import Features, to_numpy
@@ -230,11 +231,19 @@ class PairRegistration:
                           "kept": o.kept, "reason": o.reason}
         if self.trust is not None:
             v = self.verification
+            rule = rule_for(self.trust)
+            stats = {n: self.trust.statistic(n) for n in TRUST_STATISTICS}
             out["trust"] = {"answer": self.trust.answer,
-                            "statistics": {n: self.trust.statistic(n) for n in TRUST_STATISTICS},
-                            "rule": dict(TRUST_RULE),
-                            "checks": {k: val for k, val in v.to_dict().items()
-                                       if k != "timing_s"}}
+                            "statistics": {n: (x if math.isfinite(x) else None)
+                                           for n, x in stats.items()},
+                            "rule": (dict(rule) if isinstance(rule, dict) else
+                                     {"guard": dict(rule.guard), "score": rule.score.to_dict()}),
+                            "viewpoints": [None if c.viewpoint is None
+                                           else c.to_caller(c.viewpoint[None])[0].tolist()
+                                           for c in (self.src, self.tgt)],
+                            "checks": {k: (val if not isinstance(val, float)
+                                           or math.isfinite(val) else None)
+                                       for k, val in v.to_dict().items() if k != "timing_s"}}
         out["timing_s"] = dict(self.timing_s)
         return out
 
@@ -468,7 +477,8 @@ def register_described(src: Described, tgt: Described, config: FeatNetConfig,
     T_local, outcome, verification, trust = T_ransac, None, None, None
     if failure is None:
         verification = verify(f_match, f_tgt, np.asarray(res.tgt_idx), T_ransac, p_src.points,
-                              p_tgt.points, key, ransac_config)
+                              p_tgt.points, key, ransac_config,
+                              viewpoints=(p_src.viewpoint, p_tgt.viewpoint))
         timing.update(verification.timing_s)
         T_local, outcome, trust = decide(verification, int(res.num_inliers),
                                          int(res.num_matches), null, T_ransac, icp)

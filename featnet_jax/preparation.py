@@ -19,6 +19,7 @@ import numpy as np
 
 from featnet_jax.config import FeatNetConfig
 from featnet_jax.errors import PointCloudError, UserError
+from featnet_jax.free_space import seen_from
 from featnet_jax.io import clean_points, read_point_cloud
 from featnet_jax.levelling import (Levelling, check_gravity, ground_levelling,
                                    levelling_from_gravity, not_levelled)
@@ -42,6 +43,11 @@ ALREADY_VOXELISED_SHARE = 0.9
 #: :data:`AUTO_MIN_TILT_DEG`, ``"ground"`` levels by the ground plane whatever its tilt,
 #: ``"off"`` never levels (featnet_jax/levelling.py).
 LEVEL_MODES = ("auto", "ground", "off")
+#: ``Preparation.viewpoint``: ``"auto"`` takes the caller frame's origin as where the sensor
+#: stood when the cloud looks like one scan from there (:func:`featnet_jax.free_space.seen_from`:
+#: a raw scan in its sensor frame), ``"origin"`` always, ``"none"`` never (no free-space check);
+#: or ``(x, y, z)`` metres in the caller's frame.
+VIEWPOINT_MODES = ("auto", "origin", "none")
 #: ``level="auto"`` levels only from this ground-plane tilt on, degrees. Gravity-aligned real
 #: street clouds have ground planes off level by more than 1 deg (the real Oxford example pair,
 #: INS frames: 0.8 and 1.9-2.7 deg, road camber and slope; the simulator's terrain: slopes up
@@ -77,6 +83,10 @@ class Preparation:
         any length; e.g. from an IMU), or None: the cloud is levelled by it
         (:func:`featnet_jax.levelling.levelling_from_gravity`) instead of by its ground plane;
         only with ``level="auto"``.
+      viewpoint: where the sensor stood, for the free-space check of the trust rule: one of
+        :data:`VIEWPOINT_MODES` or ``(x, y, z)`` metres in the cloud's own frame. ``"auto"``
+        (default): the frame's origin when the cloud looks like one scan seen from it (a raw
+        scan; not an accumulated map, whose frame origin saw nothing in particular).
     """
 
     max_range: float = 0.0
@@ -84,6 +94,7 @@ class Preparation:
     num_points: int = MAX_POINTS
     level: str = "auto"
     gravity: tuple[float, float, float] | None = None
+    viewpoint: str | tuple[float, float, float] = "auto"
 
     def __post_init__(self):
         if self.max_range < 0 or self.voxel_size < 0 or self.num_points < 0:
@@ -98,6 +109,16 @@ class Preparation:
             if self.level != "auto":
                 raise UserError(f"gravity={g} levels the cloud by the given vector, "
                                 f"level={self.level!r} says otherwise: pass one of them")
+        if isinstance(self.viewpoint, str):
+            if self.viewpoint not in VIEWPOINT_MODES:
+                raise UserError(f"invalid preparation viewpoint={self.viewpoint!r}: one of "
+                                f"{', '.join(VIEWPOINT_MODES)}, or x,y,z in metres")
+        else:
+            v = np.asarray(self.viewpoint, np.float64).ravel()
+            if v.shape != (3,) or not np.isfinite(v).all():
+                raise UserError(f"invalid preparation viewpoint={self.viewpoint!r}: expected "
+                                "x,y,z in metres (three finite numbers)")
+            object.__setattr__(self, "viewpoint", tuple(float(x) for x in v))
 
 
 class PreparedCloud(NamedTuple):
@@ -110,12 +131,15 @@ class PreparedCloud(NamedTuple):
       levelling: how the cloud was levelled (:class:`featnet_jax.levelling.Levelling`: its
         ``rotation`` is the one applied, the identity when ``method == "none"``, with the
         reason); None: made without levelling (as ``rotation`` the identity).
+      viewpoint: (3,) float64, where the sensor stood in the local frame (metres), or None
+        when unknown (``Preparation.viewpoint``).
     """
 
     points: np.ndarray
     origin: np.ndarray
     steps: tuple[tuple[str, int], ...]
     levelling: Levelling | None = None
+    viewpoint: np.ndarray | None = None
 
     @property
     def rotation(self) -> np.ndarray:
@@ -292,5 +316,20 @@ def prepare(points: np.ndarray, rng: np.random.Generator,
                     "pass a larger --num_points (0: all points)")
         local = local[rng.permutation(len(local))[:preparation.num_points]]
         steps.append(("random_subset", len(local)))
-    return PreparedCloud(np.ascontiguousarray(local, np.float32), origin, tuple(steps),
-                         levelling)
+    points = np.ascontiguousarray(local, np.float32)
+    return PreparedCloud(points, origin, tuple(steps), levelling,
+                         local_viewpoint(points, origin, levelling, preparation.viewpoint))
+
+
+def local_viewpoint(points: np.ndarray, origin: np.ndarray, levelling: Levelling | None,
+                    viewpoint: str | tuple[float, float, float]) -> np.ndarray | None:
+    """Where the sensor of the prepared ``points (N, 3)`` (local frame) stood, in the local
+    frame (``rotation @ (v - origin)``), per ``Preparation.viewpoint``; None when unknown."""
+    if isinstance(viewpoint, str) and viewpoint == "none":
+        return None
+    v = np.zeros(3) if isinstance(viewpoint, str) else np.asarray(viewpoint, np.float64)
+    R = np.eye(3) if levelling is None else levelling.rotation
+    local = R @ (v - np.asarray(origin, np.float64))
+    if viewpoint == "auto" and not seen_from(points, local):
+        return None
+    return local

@@ -15,7 +15,10 @@ inlier count against the pair's chance consensus (:mod:`featnet_jax.acceptance`)
   :data:`FITNESS_DISTANCE` of the target before and after, and how far ICP moved the estimate
   (RANSAC and the dense clouds agree when it barely moves);
 - **the keypoints under ICP's transform**: how many putative matches ICP's transform explains,
-  so that ICP's answer, when it moved far, is judged by the same keypoint evidence.
+  so that ICP's answer, when it moved far, is judged by the same keypoint evidence;
+- **free space**, when both clouds' viewpoints are known (:mod:`featnet_jax.free_space`): the
+  share of each cloud that the answer (refined by the dense check's ICP) puts in space the other
+  sensor saw through, and the same under the best distinct mode's transform.
 
 The rule that combines them is calibrated on data (:mod:`featnet_jax.acceptance`,
 ``benchmarks/trust_calibration.py``). Everything here is NumPy / Open3D on the host except the
@@ -32,6 +35,7 @@ import numpy as np
 
 from featnet_jax.config import RansacConfig
 from featnet_jax.features import Features
+from featnet_jax.free_space import free_space_check
 from featnet_jax.geometry import rre_deg, rte
 from featnet_jax.refinement import IcpResult, icp_check
 from featnet_jax.registration import ransac
@@ -68,7 +72,10 @@ class Verification(NamedTuple):
       icp_transform: (4, 4) float64, the dense check's ICP from RANSAC's estimate.
       icp_shift_m, icp_shift_deg: how far ICP moved RANSAC's estimate (metres, degrees).
       icp_inliers: putative matches within the RANSAC threshold under ICP's transform.
-      timing_s: seconds of ``distinct_mode`` and ``dense_check``.
+      timing_s: seconds of ``distinct_mode``, ``dense_check`` (and ``free_space``).
+      free_space_icp: :func:`featnet_jax.free_space.free_space_check`'s ``violation`` under
+        ``icp_transform``; NaN when a viewpoint is unknown.
+      free_space_second: the same under ``second_transform``.
     """
 
     second_inliers: int
@@ -84,6 +91,8 @@ class Verification(NamedTuple):
     icp_shift_deg: float
     icp_inliers: int
     timing_s: dict
+    free_space_icp: float = float("nan")
+    free_space_second: float = float("nan")
 
     def to_dict(self) -> dict:
         """JSON-able fields (transforms as nested lists)."""
@@ -138,7 +147,8 @@ def distinct_mode(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, T_best: n
 def verify(f_src: Features, f_tgt: Features, tgt_idx: np.ndarray, T_ransac: np.ndarray,
            points_src: np.ndarray, points_tgt: np.ndarray, key: jax.Array,
            config: RansacConfig = RansacConfig(),
-           icp_init: tuple[IcpResult, IcpResult] | None = None
+           icp_init: tuple[IcpResult, IcpResult] | None = None,
+           viewpoints: tuple[np.ndarray | None, np.ndarray | None] | None = None
            ) -> Verification:
     """The checks of one registration (see the module docstring).
 
@@ -153,6 +163,8 @@ def verify(f_src: Features, f_tgt: Features, tgt_idx: np.ndarray, T_ransac: np.n
       icp_init: ``(before, after)`` of a dense check already made
         (:func:`featnet_jax.refinement.icp_check` from RANSAC's estimate with
         :data:`FITNESS_DISTANCE`), reused instead of running ICP again.
+      viewpoints: ``(source, target)`` sensor positions (3,) in the clouds' local frames, or
+        None (either None: no free-space check).
     Returns:
       :class:`Verification`.
     """
@@ -173,6 +185,13 @@ def verify(f_src: Features, f_tgt: Features, tgt_idx: np.ndarray, T_ransac: np.n
     T_icp = after.transform
     icp_inl = int(np.sum(valid & (residuals(src, dst, T_icp) < config.threshold)))
     t2 = time.perf_counter()
+    timing = {"distinct_mode": t1 - t0, "dense_check": t2 - t1}
+    fs_icp = fs_second = float("nan")
+    vs, vt = viewpoints if viewpoints is not None else (None, None)
+    if vs is not None and vt is not None:
+        fs_icp = free_space_check(points_src, vs, points_tgt, vt, T_icp).violation
+        fs_second = free_space_check(points_src, vs, points_tgt, vt, T2).violation
+        timing["free_space"] = time.perf_counter() - t2
     return Verification(
         second_inliers=second, second_transform=T2, inlier_spread=spread,
         keypoint_spread=scene_spread,
@@ -180,4 +199,4 @@ def verify(f_src: Features, f_tgt: Features, tgt_idx: np.ndarray, T_ransac: np.n
         rmse_ransac=before.inlier_rmse, rmse_icp=after.inlier_rmse,
         icp_transform=T_icp, icp_shift_m=rte(T_icp, T_ransac),
         icp_shift_deg=rre_deg(T_icp, T_ransac), icp_inliers=icp_inl,
-        timing_s={"distinct_mode": t1 - t0, "dense_check": t2 - t1})
+        timing_s=timing, free_space_icp=fs_icp, free_space_second=fs_second)

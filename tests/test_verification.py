@@ -128,7 +128,7 @@ def test_trust_statistics_and_directions():
 @pytest.mark.parametrize("stat,value,phrase", [
     ("inlier_excess", dict(num_inliers=10), "may not overlap"),
     ("mode_lead", dict(second_inliers=78), "repeated structure"),
-    ("icp_shift_m", dict(icp_shift_m=2.8, icp_shift_deg=9.5, fitness_icp=0.96), "--icp"),
+    ("icp_shift_m", dict(icp_shift_m=2.8, icp_shift_deg=9.5, fitness_icp=0.96), "disagree"),
     ("inlier_spread", dict(inlier_spread=0.2), "one line"),
 ])
 def test_trust_failure_names_the_failing_bound(stat, value, phrase):
@@ -149,6 +149,44 @@ def test_icp_answer_and_record_evidence_agree():
     e_i = acc.evidence_of_record(rec, "icp")
     assert e_r.answer == "ransac" and e_r.num_inliers == 27
     assert e_i.answer == "icp" and e_i.num_inliers == 19
+    # ICP's answer is judged with its move from RANSAC's estimate as measured (not as its own
+    # fixed point): keypoints and dense clouds that disagree speak against either answer
+    assert e_i.icp_shift_m == pytest.approx(2.77) and e_i.statistic("fitness_gain") > 0.2
+    assert np.isnan(e_i.free_space)
+    rec["free_space_icp"] = {"violation_src": 0.02, "violation_tgt": 0.09}
+    rec["free_space_second"] = {"violation_src": 0.2, "violation_tgt": 0.1}
+    e_v = acc.evidence_of_record(rec)
+    assert e_v.free_space == pytest.approx(0.09)
+    assert e_v.statistic("free_space_lead") == pytest.approx(0.2 - 0.09)
+
+
+def test_rule_for_uses_the_free_space_rule_only_when_known():
+    assert acc.rule_for(_evidence()) is acc.TRUST_RULE
+    assert acc.rule_for(_evidence(free_space=0.01)) is acc.TRUST_RULE_VIEWPOINTS
+    rule = acc.TRUST_RULE_VIEWPOINTS
+    assert all(n in acc.TRUST_STATISTICS for n in rule.score.names)
+    assert any(n in acc.FREE_SPACE_STATISTICS for n in rule.score.names)
+
+
+def test_trust_score_matches_a_plain_reference():
+    score = acc.TRUST_RULE_VIEWPOINTS.score
+    e = _evidence(free_space=0.03, free_space_second=0.2)
+    z = [(acc.TRUST_STATISTICS[n] * e.statistic(n) - m) / sc
+         for n, m, sc in zip(score.names, score.mean, score.scale)]
+    ref = score.bias + float(np.dot(score.weights, np.clip(z, -score.CLIP, score.CLIP)))
+    assert score.value(e) == pytest.approx(ref)
+    assert sum(score.contributions(e).values()) + score.bias == pytest.approx(ref)
+
+
+def test_scored_rule_names_what_weighs_most_against_the_answer():
+    good = _evidence(num_inliers=90, second_inliers=10, free_space=0.005, free_space_second=0.3)
+    assert acc.trust_failure(good) is None
+    # the same keypoint evidence, but a third of the points where the other sensor saw through
+    bad = good._replace(free_space=0.33, free_space_second=0.33)
+    msg = acc.trust_failure(bad)
+    assert msg is not None and "saw through" in msg and "\n" not in msg
+    # the guard still comes first
+    assert "may not overlap" in acc.trust_failure(good._replace(num_inliers=12))
 
 
 def test_ransac_config_of_distinct_mode_is_the_pairs():

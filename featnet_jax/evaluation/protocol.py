@@ -39,6 +39,7 @@ from featnet_jax.evaluation.cluster_validation import TABLE1_RADIUS, ClusterVali
 from featnet_jax.evaluation.fpr import fpr95
 from featnet_jax.features import Features, to_numpy, valid_rows
 from featnet_jax.geometry import random_yaw_transform, rre_deg, rte
+from featnet_jax.preparation import local_viewpoint
 from featnet_jax.registration import register_features, registration_null
 from featnet_jax.verification import verify
 
@@ -232,9 +233,13 @@ def trusted(f_src: Features, f_tgt: Features, points_src: np.ndarray, points_tgt
         return False
     f_src, f_tgt = to_numpy(f_src), to_numpy(f_tgt)
     null = int(registration_null(f_src, f_tgt, result, key, ransac_config))
+    # the viewpoints as register's default finds them: each frame's origin when the cloud
+    # looks like one scan from there
+    viewpoints = tuple(local_viewpoint(p, np.zeros(3), None, "auto")
+                       for p in (points_src, points_tgt))
     v = verify(f_src, f_tgt, np.asarray(result.tgt_idx), np.asarray(result.transform, np.float64),
                np.asarray(points_src, np.float32), np.asarray(points_tgt, np.float32), key,
-               ransac_config)
+               ransac_config, viewpoints=viewpoints)
     return trust_failure(trust_evidence(int(result.num_inliers), int(result.num_matches), null,
                                         v)) is None
 

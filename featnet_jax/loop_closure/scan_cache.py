@@ -72,6 +72,8 @@ def save(path: str | os.PathLike, described: Described) -> None:
     arrays = {"points": cloud.points, "origin": cloud.origin,
               "steps": np.asarray(json.dumps(list(cloud.steps))),
               **{f"features_{name}": np.asarray(value) for name, value in f._asdict().items()}}
+    if cloud.viewpoint is not None:
+        arrays["viewpoint"] = np.asarray(cloud.viewpoint, np.float64)
     if lv is not None:
         arrays.update(levelling_rotation=lv.rotation, levelling_normal=lv.normal,
                       levelling_numbers=np.array([lv.tilt_deg, lv.inlier_share, lv.height]),
@@ -93,7 +95,8 @@ def load(path: str | os.PathLike) -> Described:
                 levelling = Levelling(z["levelling_rotation"], tilt, z["levelling_normal"], share,
                                       method, reason, height)
             steps = tuple((str(a), int(b)) for a, b in json.loads(str(z["steps"])))
-            cloud = PreparedCloud(z["points"], z["origin"], steps, levelling)
+            viewpoint = z["viewpoint"] if "viewpoint" in z else None
+            cloud = PreparedCloud(z["points"], z["origin"], steps, levelling, viewpoint)
             features = Features(*(z[f"features_{name}"] for name in Features._fields))
     except (OSError, KeyError, ValueError) as e:
         raise UserError(f"{path}: not a readable feature cache file ({e}); delete it and rerun "

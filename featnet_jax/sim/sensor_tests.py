@@ -16,7 +16,8 @@ The stored clouds are levelled whatever the mount's tilt: the tilt shapes what t
 
 Output, one folder per cell, ``out/<sensor>/<scene>/``: ``test_models/{idx}.bin`` (float32
 ``x y z nx ny nz``; pair ``i`` is clouds ``2i`` and ``2i + 1``), ``test_models/groundtruths.txt``
-(``T`` maps ``2i + 1`` into ``2i``'s frame), ``cell.json`` (per pair: layout seed, spacing,
+(``T`` maps ``2i + 1`` into ``2i``'s frame), ``test_models/viewpoints.txt`` (``idx x y z``: where
+the sensor stood in each cloud's frame, metres; single-scan sensors only), ``cell.json`` (per pair: layout seed, spacing,
 mounts, point counts), :data:`CELL_SETTINGS` (written first) and ``COMPLETE`` (written last). A
 cell is seeded by ``[seed, scene, pair, ...]`` only: the cells of one scene share layouts, poses
 (per platform) and visits, whatever else is generated; a rerun skips finished cells.
@@ -54,6 +55,8 @@ VERSION = 1
 CELL_SETTINGS = ".sensor_test.json"
 #: A cell's per-pair record.
 CELL_RECORD = "cell.json"
+#: Per cloud, where its sensor stood in its frame (``idx x y z``, metres), in ``test_models/``.
+VIEWPOINTS = "viewpoints.txt"
 #: Default pairs per cell.
 DEFAULT_PAIRS = 10
 #: Route length a push-broom cloud accumulates, m (``make_synthetic``'s test clouds:
@@ -257,9 +260,13 @@ def _scan_pair(cell: Cell, kind: SceneKind, seed: int, pair: int) -> tuple[list,
         (c1, o1, R1), (c2, o2, R2) = clouds_
         overlap = overlap_share(c1, c2, pair_transform(o1, R1, o2, R2))
         if overlap >= MIN_OVERLAP:
-            for scan, (_, centre, R) in zip(extra["scans"], clouds_):
+            origins = extra.pop("origins", None)
+            for k, (scan, (_, centre, R)) in enumerate(zip(extra["scans"], clouds_)):
                 scan["centre_m"] = [round(float(x), 4) for x in centre]
                 scan["yaw_deg"] = round(float(np.degrees(np.arctan2(R[1, 0], R[0, 0]))), 4)
+                if origins is not None:
+                    # where the sensor stood, in the stored cloud's frame (free-space checks)
+                    scan["sensor_m"] = [round(float(x), 4) for x in R @ (origins[k] - centre)]
             record = {"pair": pair, "layout_seed": lseed, "attempt": attempt,
                       "spacing_m": round(spacing, 4), "overlap": round(overlap, 4),
                       "centre_distance_m": round(float(np.linalg.norm(clouds_[1][1]
@@ -308,7 +315,7 @@ def _single_scan_pair(sensor, platform: Platform, kind: SceneKind, lseed: int,
         mounts.append({"height_m": round(mount.height, 4), "pitch_deg": round(mount.pitch_deg, 3),
                        "roll_deg": round(mount.roll_deg, 3), "points": len(cloud)})
     extra = {"sensor_distance_m": round(float(np.linalg.norm(origins[1] - origins[0])), 4),
-             "scans": mounts}
+             "scans": mounts, "origins": origins}
     return out, extra
 
 
@@ -413,6 +420,11 @@ def generate_cell(out: str | os.PathLike, cell: Cell, seed: int, pairs: int = DE
     layouts.write_text(str(cell_dir / CELL_RECORD),
                        [json.dumps({"cell": cell.to_dict(), "pairs": records}, indent=1)])
     layouts.write_groundtruths(str(test_dir / "groundtruths.txt"), gts)
+    viewpoints = [(2 * i + k, s["sensor_m"]) for i, r in enumerate(records)
+                  for k, s in enumerate(r["scans"]) if "sensor_m" in s]
+    if viewpoints:
+        layouts.write_text(str(test_dir / VIEWPOINTS),
+                           [f"{idx} {x:.4f} {y:.4f} {z:.4f}" for idx, (x, y, z) in viewpoints])
     summary = {"cell": cell.name, "pairs": pairs, "clouds": 2 * pairs,
                "points_mean": round(float(np.mean([s["points"] for r in records
                                                    for s in r["scans"]])), 1),
