@@ -74,8 +74,11 @@ def test_register_recovers_a_shift_with_icp(model, pair):
                        "null_inliers", "inlier_excess", "preparation",
                        "config", "ransac", "icp", "trust", "timing_s"]
     assert d["inlier_excess"] == r.num_inliers - r.null_inliers == r.evidence.inlier_excess
+    both_viewpoints = None not in d["trust"]["viewpoints"]   # the free-space check ran
     assert set(d["timing_s"]) == {"prepare", "features_src", "features_tgt", "ransac", "null",
-                                  "distinct_mode", "dense_check"}
+                                  "distinct_mode", "dense_check"} | (
+                                      {"free_space"} if both_viewpoints else set())
+    assert (d["trust"]["checks"]["free_space_icp"] is not None) == both_viewpoints
     assert d["trust"]["answer"] == ("icp" if r.icp.kept else "ransac")
     assert set(d["trust"]["statistics"]) == set(TRUST_STATISTICS)
     assert d["ransac"]["transform"] == r.transform_ransac.tolist()
