@@ -337,7 +337,8 @@ def analyse(args) -> None:
     cal, val = load(args.calibration, args.cache_dir), load(args.validation, args.cache_dir)
     lines = []
     if getattr(args, "viewpoints_only", False):
-        cal, val = ([r for r in rs if "free_space_icp" in r] for rs in (cal, val))
+        cal, val = ([r for r in rs if isinstance(r.get("free_space_icp"), dict)]
+                    for rs in (cal, val))
         lines.append("pairs with both viewpoints only (free-space statistics known)")
     sc, lc, rc = labelled(cal, "ransac")
     n_cls = {c: int(np.sum(lc == c)) for c in ("correct", "aliased", "non_overlapping")}

@@ -141,7 +141,8 @@ def pair_record(cache: CloudCache, src: tuple[str, int], tgt: tuple[str, int],
            "second_shift_m": rte(v.second_transform, T_r),
            "second_shift_deg": rre_deg(v.second_transform, T_r),
            **{k: val for k, val in v._asdict().items()
-              if k not in ("second_transform", "icp_transform", "timing_s")},
+              if k not in ("second_transform", "icp_transform", "timing_s", "free_space_icp",
+                           "free_space_second")},
            "timing_s": {"ransac": t1 - t0, "null": t2 - t1, **v.timing_s},
            "transform_ransac": T_r.tolist(), "transform_icp": v.icp_transform.tolist(),
            "transform_second": np.asarray(v.second_transform).tolist()}

@@ -5,6 +5,7 @@ r"""The supervision study of issue 21: the paper's weak recipe beside pose super
   python -m experiments.train --config=configs/weak_study.py:weak+pose --data_dir=data/synth --workdir=runs/study_weak+pose
   python -m experiments.train --config=configs/weak_study.py:pose      --data_dir=data/synth --workdir=runs/study_pose
   python -m experiments.plot_curves --runs=runs/study_weak,runs/study_weak+pose,runs/study_pose --out=docs/supervision_study.png
+  python -m experiments.train --config=configs/weak_study.py:weak_pca  --data_dir=data/synth --workdir=runs/weak_pca
 
 The argument picks the loss; everything else is the same for the three runs: the same seed (hence
 the same initial parameters and the same batches), the same data, the same schedule, the paper's
@@ -30,13 +31,19 @@ from configs.oxford import get_base_config
 
 #: The runs of the study, by the argument of ``--config=configs/weak_study.py:ARG``.
 STUDY_LOSSES = ("weak", "weak+pose", "pose")
+#: Issue 30 point 3: the weak recipe again from scratch with the PCA orientation (the learned
+#: one stayed at chance in the study: BUILD_NOTES section 6) and a longer schedule, under the
+#: present conventions (not pinned to dfc0fee): ``--config=configs/weak_study.py:weak_pca``.
+LONG_RUNS = ("weak_pca",)
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     loss = arg or "weak"
+    if loss in LONG_RUNS:
+        return _weak_pca()
     if loss not in STUDY_LOSSES:
-        raise ValueError(f"configs/weak_study.py: argument must be one of {STUDY_LOSSES}, "
-                         f"got {loss!r}")
+        raise ValueError(f"configs/weak_study.py: argument must be one of "
+                         f"{STUDY_LOSSES + LONG_RUNS}, got {loss!r}")
     c = get_base_config()
     c.dataset = "synthetic"
     c.loss = loss
@@ -59,4 +66,28 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.augment_order = "rigid_then_jitter"
     c.anchor_as_positive = False
     c.val_skip_pairs = 0
+    return c
+
+
+def _weak_pca() -> ml_collections.ConfigDict:
+    """The weak-only run of issue 30 point 3: no pose anywhere (GPS triplets, the detector
+    trained through the loss's attention), the PCA orientation of the shipped default, 200
+    pretrain + 2,300 full steps (Adam 1e-3, cosine, 50 warm-up steps), validation FPR@95 and a
+    checkpoint every 250 steps; the present conventions of configs/oxford.py otherwise."""
+    c = get_base_config()
+    c.dataset = "synthetic"
+    c.loss = "weak"
+    c.model.orientation = "pca"
+    c.model.detector_loss = "weak"
+    c.model.pose_weighting = "uniform"
+    c.model.num_clusters = 256
+    c.optimizer.lr = 1e-3
+    c.optimizer.schedule = "cosine"
+    c.optimizer.warmup_steps = 50
+    c.pretrain_steps = 200
+    c.full_steps = 2300
+    c.checkpoint_every_steps = 250
+    c.eval_every_steps = 250
+    c.eval_num_pairs = 1000
+    c.log_every_steps = 10
     return c

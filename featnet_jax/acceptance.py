@@ -235,8 +235,9 @@ def evidence_of_record(record: dict, mode: str = "ransac") -> TrustEvidence:
     answer = icp_answer(r["fitness_ransac"], r["fitness_icp"]) if mode == "icp" else "ransac"
 
     def violation(key):
-        fs = r.get(key)
-        return max(fs["violation_src"], fs["violation_tgt"]) if fs else float("nan")
+        fs = r.get(key)   # a FreeSpace as a dict, or absent (a viewpoint unknown)
+        return (max(fs["violation_src"], fs["violation_tgt"]) if isinstance(fs, dict)
+                else float("nan"))
     return _evidence(answer, r["num_inliers"], r["icp_inliers"], r["num_matches"],
                      r["null_inliers"], r["second_inliers"], r["inlier_spread"],
                      r["keypoint_spread"], r["fitness_ransac"], r["fitness_icp"],
