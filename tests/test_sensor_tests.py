@@ -164,3 +164,27 @@ def test_sim_stats_prints_one_row_per_cell(made, tmp_path):
     for c in cols:   # cell, clouds, 12 statistics, overlap, pairs, ISS + FPFH success
         assert len(c) == 17 and c[1] == "1" and c[-2] == "1", c
         assert c[-3].endswith("%") and c[-1] in ("0%", "100%"), c
+
+
+def test_viewpoints_are_where_the_sensor_saw_from(made):
+    """``viewpoints.txt`` of single-scan cells: each cloud is one scan seen from its viewpoint
+    (featnet_jax.free_space.seen_from) and not from 5 m off; the two viewpoints are as far apart
+    as the record's sensors, once mapped by the ground truth; none for the push-broom cell."""
+    from featnet_jax.free_space import hidden_share, seen_from
+    out, _ = made
+    for name in CELLS:
+        path = out / name / "test_models" / st.VIEWPOINTS
+        if name.startswith("sick_lms151"):
+            assert not path.exists()
+            continue
+        rows = np.loadtxt(path, ndmin=2)
+        assert rows[:, 0].tolist() == [0, 1]
+        ds = get_dataset("synthetic", out / name)
+        (i, j, T), = ds.test_pairs()
+        for k in (0, 1):
+            c = ds.load_test_cloud(k)[:, :3]
+            assert seen_from(c, rows[k, 1:]), name
+            assert hidden_share(c, rows[k, 1:]) < hidden_share(c, rows[k, 1:] + [5.0, 0, 0])
+        record = json.loads((out / name / st.CELL_RECORD).read_text())["pairs"][0]
+        moved = T[:3, :3] @ rows[j, 1:] + T[:3, 3]
+        assert abs(np.linalg.norm(moved - rows[i, 1:]) - record["sensor_distance_m"]) < 1e-2
