@@ -40,26 +40,14 @@ LONG_RUNS = ("weak_pca",)
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     loss = arg or "weak"
     if loss in LONG_RUNS:
-        return _weak_pca()
+        # issue 30 point 3: the weak recipe with the PCA orientation of the shipped default, 200
+        # pretrain + 2,300 full steps, validation and a checkpoint every 250 steps; the present
+        # conventions of configs/oxford.py otherwise (not pinned)
+        return _study("weak", orientation="pca", full_steps=2300, every=250)
     if loss not in STUDY_LOSSES:
         raise ValueError(f"configs/weak_study.py: argument must be one of "
                          f"{STUDY_LOSSES + LONG_RUNS}, got {loss!r}")
-    c = get_base_config()
-    c.dataset = "synthetic"
-    c.loss = loss
-    c.model.orientation = "learned"          # the paper's
-    c.model.detector_loss = "weak" if loss == "weak" else "match"
-    c.model.pose_weighting = "uniform"
-    c.model.num_clusters = 256
-    c.optimizer.lr = 1e-3
-    c.optimizer.schedule = "cosine"
-    c.optimizer.warmup_steps = 50
-    c.pretrain_steps = 200
-    c.full_steps = 800
-    c.checkpoint_every_steps = 100
-    c.eval_every_steps = 100
-    c.eval_num_pairs = 1000
-    c.log_every_steps = 10
+    c = _study(loss, orientation="learned", full_steps=800, every=100)   # the paper's
     # Pinned to the conventions of the code that started these runs (commit dfc0fee), so that
     # the runs resume and compare like with like: the augmentation order before Rotate1D came
     # first, anchors never their own positive, validation on a random 1,000 of all 5,000 pairs.
@@ -69,25 +57,26 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     return c
 
 
-def _weak_pca() -> ml_collections.ConfigDict:
-    """The weak-only run of issue 30 point 3: no pose anywhere (GPS triplets, the detector
-    trained through the loss's attention), the PCA orientation of the shipped default, 200
-    pretrain + 2,300 full steps (Adam 1e-3, cosine, 50 warm-up steps), validation FPR@95 and a
-    checkpoint every 250 steps; the present conventions of configs/oxford.py otherwise."""
+def _study(loss: str, orientation: str, full_steps: int, every: int
+           ) -> ml_collections.ConfigDict:
+    """What every run here shares: the synthetic set, ``loss`` (the weak one trains the
+    detector through its attention weights, the others through the pose-supervised
+    matchability term), K = 256, Adam 1e-3 with cosine decay and 50 warm-up steps, 200 pretrain
+    steps, validation FPR@95 on 1,000 cluster pairs and a checkpoint every ``every`` steps."""
     c = get_base_config()
     c.dataset = "synthetic"
-    c.loss = "weak"
-    c.model.orientation = "pca"
-    c.model.detector_loss = "weak"
+    c.loss = loss
+    c.model.orientation = orientation
+    c.model.detector_loss = "weak" if loss == "weak" else "match"
     c.model.pose_weighting = "uniform"
     c.model.num_clusters = 256
     c.optimizer.lr = 1e-3
     c.optimizer.schedule = "cosine"
     c.optimizer.warmup_steps = 50
     c.pretrain_steps = 200
-    c.full_steps = 2300
-    c.checkpoint_every_steps = 250
-    c.eval_every_steps = 250
+    c.full_steps = full_steps
+    c.checkpoint_every_steps = every
+    c.eval_every_steps = every
     c.eval_num_pairs = 1000
     c.log_every_steps = 10
     return c
