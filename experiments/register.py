@@ -309,10 +309,11 @@ def _print_summary(res, result, preparation) -> None:
     if "trust" in res:
         c = res["trust"]["checks"]
         fs = c.get("free_space_icp")
-        free = (f"; free space: {fs:.1%} of the points where the other sensor saw through "
-                f"({t.get('free_space', 0.0):.2f} s)" if fs is not None else
+        free = (f"; free space: {fs:.1%} of the points lie where the other sensor saw through"
+                if fs is not None else
                 "; free space not checked (a viewpoint unknown: --viewpoint)")
-        print(f"  checks ({t['distinct_mode'] + t['dense_check']:.2f} s): best distinct RANSAC "
+        spent = t["distinct_mode"] + t["dense_check"] + t.get("free_space", 0.0)
+        print(f"  checks ({spent:.2f} s): best distinct RANSAC "
               f"answer {c['second_inliers']} inliers; inlier spread {c['inlier_spread']:.1f} m; "
               f"ICP of the dense clouds from RANSAC's estimate moved it {c['icp_shift_m']:.2f} m, "
               f"{c['icp_shift_deg']:.2f} deg, fitness {c['fitness_ransac']:.3f} -> "

@@ -30,9 +30,12 @@ That count-only rule is now the guard of the trust rule (issue 26, the second ha
 module): on simulated cells of every sensor and scene kind it alone trusted 12.3 % of wrong
 answers, most of them overlapping pairs registered one repetition off (aliasing) and clouds of
 other places of one layout grid. :class:`TrustEvidence` adds the checks of
-:mod:`featnet_jax.verification`, and :data:`TRUST_RULE` bounds four statistics, fitted by
-``benchmarks/trust_calibration.py`` (docs/trust_calibration.md: 1.3 % of wrong answers and
-63.9 % of correct ones trusted on held-out cells).
+:mod:`featnet_jax.verification`; :func:`rule_for` picks the rule for what is known. With both
+clouds' viewpoints (raw scans: :mod:`featnet_jax.free_space`), :data:`TRUST_RULE_VIEWPOINTS`, the
+guard and a calibrated score of ten statistics, free space among them (held-out cells: 0.5 % of
+wrong answers and 70.9 % of correct ones trusted); without, :data:`TRUST_RULE`, bounds on four
+statistics (1.3 % and 63.9 %). Both fitted by ``benchmarks/trust_calibration.py``
+(docs/trust_calibration.md).
 """
 from __future__ import annotations
 
