@@ -8,7 +8,11 @@ the per-sensor simulator (featnet_jax.sim.sensor_tests.scan_pair) and registered
   refuses: a parking garage pair registered one column bay off with 51 inliers against 0 by
   chance, and a hand-held corridor pair slid along the corridor;
 - clouds of different places: two garages of different layouts (50 inliers beyond chance, a
-  bay grid that lines up), and a hall against a garage.
+  bay grid that lines up), and a hall against a garage;
+- with the scans' viewpoints (``Preparation(viewpoint=...)``, the rule with free space,
+  ``TRUST_RULE_VIEWPOINTS``): two garage pairs registered a bay off that the rule without
+  viewpoints trusts, refused because the answer puts 13-20 % of the points where the other
+  sensor saw through; the hall pair still trusted.
 """
 from __future__ import annotations
 
@@ -16,9 +20,10 @@ import numpy as np
 import pytest
 
 from featnet_jax import pipeline
-from featnet_jax.acceptance import TRUST_RULE
+from featnet_jax.acceptance import TRUST_RULE, trust_failure
 from featnet_jax.evaluation.metrics import is_success
 from featnet_jax.geometry import rre_deg, rte
+from featnet_jax.preparation import Preparation
 from featnet_jax.pretrained import load_default
 from featnet_jax.sim.sensor_tests import SENSOR_TEST_MATRIX, scan_pair
 
@@ -79,3 +84,38 @@ def test_aliased_pairs_are_refused(model, cell, pair, why):
 def test_other_places_are_refused(model, src, tgt):
     r = _register(model, _cloud(*src), _cloud(*tgt))
     assert not r.success and r.failure.startswith("registration not trusted")
+
+
+def _viewpoint(cell: str, idx: int) -> tuple[float, float, float]:
+    """Where cloud ``idx``'s sensor stood in its frame (the record's ``sensor_m``)."""
+    record = scan_pair(_cell(cell), SEED, idx // 2)[3]
+    return tuple(record["scans"][idx % 2]["sensor_m"])
+
+
+def _register_seen(model, cell, pair):
+    """Pair ``pair`` of ``cell`` registered as ``register`` does with both viewpoints known."""
+    variables, config = model
+    src, tgt = 2 * pair + 1, 2 * pair
+    return pipeline.register(_cloud(cell, src), _cloud(cell, tgt), variables, config,
+                             preparation=Preparation(viewpoint=_viewpoint(cell, src)),
+                             preparation_tgt=Preparation(viewpoint=_viewpoint(cell, tgt)))
+
+
+@pytest.mark.parametrize("cell,pair", [("hdl32e/parking_garage", 8),
+                                       ("vlp16/parking_garage", 5)])
+def test_free_space_refuses_garages_one_bay_off(model, cell, pair):
+    r = _register_seen(model, cell, pair)
+    T = _truth(cell, pair)
+    assert not is_success(rte(r.transform, T), rre_deg(r.transform, T))   # aliased: wrong
+    assert trust_failure(r.trust, TRUST_RULE) is None      # trusted without the viewpoints
+    assert r.trust.free_space > 0.1                        # 13-20 % seen through
+    assert not r.success and "the other sensor saw through" in r.failure
+    assert "\n" not in r.failure
+
+
+def test_correct_hall_pair_is_trusted_with_its_viewpoints(model):
+    cell, pair = "os0_128/indoor_hall", 8
+    r = _register_seen(model, cell, pair)
+    T = _truth(cell, pair)
+    assert is_success(rte(r.transform, T), rre_deg(r.transform, T))
+    assert r.trust.free_space < 0.05 and r.success and r.failure is None
