@@ -1,5 +1,11 @@
 """Free-space consistency (featnet_jax/free_space.py): against a plain NumPy reference, on scans
 ray-cast in a room with pillars, and the scan-or-map test of the viewpoint."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -142,3 +148,37 @@ def test_bad_viewpoint_is_a_user_error():
         Preparation(viewpoint="sensor")
     with pytest.raises(UserError, match="viewpoint"):
         Preparation(viewpoint=(1.0, float("nan"), 0.0))
+
+
+VIEWPOINT_DRIVER = """
+import json, sys
+from absl import flags
+from experiments import _preparation as P
+from featnet_jax.errors import UserError
+P.define_preparation_flags()
+out = []
+for argv in json.loads(sys.argv[1]):
+    flags.FLAGS.unparse_flags()
+    flags.FLAGS(["x"] + argv)
+    try:
+        out.append([0, P.preparation_from_flags().viewpoint])
+    except UserError as e:
+        out.append([2, str(e)])
+print("RESULT " + json.dumps(out))
+"""
+
+
+def test_viewpoint_flag():
+    """--viewpoint: a mode or x,y,z; anything else a UserError naming the flag."""
+    cases = [([], [0, "auto"]), (["--viewpoint=none"], [0, "none"]),
+             (["--viewpoint=1,2,0.5"], [0, [1.0, 2.0, 0.5]]),
+             (["--viewpoint=sensor"], [2, "--viewpoint='sensor'"]),
+             (["--viewpoint=1,2"], [2, "--viewpoint='1,2'"])]
+    r = subprocess.run([sys.executable, "-c", VIEWPOINT_DRIVER, json.dumps([a for a, _ in cases])],
+                       cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True,
+                       timeout=300, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    assert r.returncode == 0, r.stderr
+    for (argv, (code, expect)), (got_code, got) in zip(
+            cases, json.loads(r.stdout.split("RESULT ")[-1])):
+        assert got_code == code, (argv, got)
+        assert (expect in got) if code else (got == expect), (argv, got)
