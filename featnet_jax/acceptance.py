@@ -313,10 +313,10 @@ TRUST_RULE_VIEWPOINTS: dict[str, float] | ScoredRule = ScoredRule(
     TrustScore(names=("inlier_excess", "mode_lead", "mode_ratio", "inlier_spread",
                       "spread_share", "fitness_gain", "icp_shift_m", "icp_shift_deg",
                       "free_space", "free_space_lead"),
-               mean=(35.38, 22.96, -0.5085, 6.255, 0.621, -0.01762, -0.9464, -2.594, -0.07476, 0.081),
-               scale=(23.35, 22.04, 0.2396, 3.337, 0.261, 0.03913, 1.149, 3.465, 0.06851, 0.123),
-               weights=(0.1564, -0.5044, 1.027, 1.339, 0.3742, 1.177, 1.931, 0.2546, 2.571, 1.51),
-               bias=-1.443, threshold=1.406))
+               mean=(35.38, 22.96, -0.5085, 6.255, 0.621, -0.01762, -0.9464, -2.594, -0.04433, 0.0577),
+               scale=(23.35, 22.04, 0.2396, 3.337, 0.261, 0.03913, 1.149, 3.465, 0.04702, 0.0933),
+               weights=(-0.01257, 0.1424, 0.6035, 1.103, 0.7137, 1.221, 1.896, 0.3159, 2.949, 1.54),
+               bias=-1.479, threshold=1.234))
 
 
 def rule_for(evidence: TrustEvidence) -> dict[str, float] | ScoredRule:

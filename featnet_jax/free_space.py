@@ -10,7 +10,7 @@ the visibility check of map-merging and loop-closure verification, on two clouds
 sensor positions (a raw scan's own origin; ``test_models/viewpoints.txt`` of the simulator).
 
 :func:`depth_image` bins one cloud by direction from its viewpoint (azimuth x elevation cells of
-:data:`BIN_DEG`) and keeps the nearest return per cell, then the nearest over each cell's 3 x 3
+:data:`BIN_DEG`, 2 deg) and keeps the nearest return per cell, then the nearest over each cell's 3 x 3
 neighbourhood (a conservative free-space extent: a point near a depth edge is never counted
 against the far side). :func:`violations` counts the points of another cloud that fall in
 observed cells more than :data:`MARGIN_M` + :data:`RELATIVE_MARGIN` x depth in front of that
@@ -23,8 +23,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-#: Angular cell of the depth image, degrees (azimuth and elevation).
-BIN_DEG = 1.0
+#: Angular cell of the depth image, degrees (azimuth and elevation). Chosen on the trust
+#: calibration's seed-2 cells (docs/trust_calibration.md): 2 deg separates correct from aliased
+#: answers best (AUC 0.845 against 0.816 at 1 deg, 0.809 at 2.5 deg, 0.794 at 3 deg) and halves
+#: the share of a VLP-16's correct pairs seen through (its beams are 2 deg apart: median 1.8 %
+#: against 6.8 % at 1 deg).
+BIN_DEG = 2.0
 #: A point counts as seen through when it lies this far (metres) in front of the free-space
 #: extent of its cell, plus :data:`RELATIVE_MARGIN` of that extent: sensor noise, the 0.2 m
 #: voxels and the spread of ranges inside one cell at grazing incidence.

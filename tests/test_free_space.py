@@ -90,8 +90,8 @@ def test_right_answer_is_consistent_and_a_shifted_one_is_not():
     right = fs.free_space_check(pb, np.zeros(3), pa, np.zeros(3), _T(B - A))
     # one pillar period along the hall: the pillar rows line up again, the end walls do not
     wrong = fs.free_space_check(pb, np.zeros(3), pa, np.zeros(3), _T(B - A + [6.0, 0.0, 0.0]))
-    assert right.violation < 0.02          # pillar edges, grazing floor and ceiling: ~1.2 %
-    assert wrong.violation > max(0.04, 3 * right.violation)
+    assert right.violation < 0.01          # 2 deg cells: 0 % here (1.2 % with 1 deg cells)
+    assert wrong.violation > max(0.015, 3 * right.violation)    # 2.4 %: the end walls
     assert min(right.judged_src, right.judged_tgt) > 1000
 
 

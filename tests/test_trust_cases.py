@@ -11,7 +11,7 @@ the per-sensor simulator (featnet_jax.sim.sensor_tests.scan_pair) and registered
   bay grid that lines up), and a hall against a garage;
 - with the scans' viewpoints (``Preparation(viewpoint=...)``, the rule with free space,
   ``TRUST_RULE_VIEWPOINTS``): two garage pairs registered a bay off that the rule without
-  viewpoints trusts, refused because the answer puts 13-20 % of the points where the other
+  viewpoints trusts, refused because the answer puts 9 % or more of the points where the other
   sensor saw through; the hall pair still trusted.
 """
 from __future__ import annotations
@@ -108,7 +108,7 @@ def test_free_space_refuses_garages_one_bay_off(model, cell, pair):
     T = _truth(cell, pair)
     assert not is_success(rte(r.transform, T), rre_deg(r.transform, T))   # aliased: wrong
     assert trust_failure(r.trust, TRUST_RULE) is None      # trusted without the viewpoints
-    assert r.trust.free_space > 0.1                        # 13-20 % seen through
+    assert r.trust.free_space > 0.05                       # 9 % or more seen through
     assert not r.success and "the other sensor saw through" in r.failure
     assert "\n" not in r.failure
 
