@@ -25,9 +25,9 @@ import numpy as np
 
 #: Angular cell of the depth image, degrees (azimuth and elevation). Chosen on the trust
 #: calibration's seed-2 cells (docs/trust_calibration.md): 2 deg separates correct from aliased
-#: answers best (AUC 0.845 against 0.816 at 1 deg, 0.809 at 2.5 deg, 0.794 at 3 deg) and halves
-#: the share of a VLP-16's correct pairs seen through (its beams are 2 deg apart: median 1.8 %
-#: against 6.8 % at 1 deg).
+#: answers well (AUC 0.845 against 0.816 at 1 deg, 0.855 at 1.5 deg, 0.809 at 2.5 deg, 0.794 at
+#: 3 deg) and cuts the share of a VLP-16's correct pairs seen through to about a quarter (its
+#: beams are 2 deg apart: median 1.8 % against 6.8 % at 1 deg, 2.3 % at 1.5 deg).
 BIN_DEG = 2.0
 #: A point counts as seen through when it lies this far (metres) in front of the free-space
 #: extent of its cell, plus :data:`RELATIVE_MARGIN` of that extent: sensor noise, the 0.2 m
