@@ -10,7 +10,13 @@ pairs of different places (issue 26).
         --cache_dir C/features [--weights NAME] [--detector_stride 2 --detector_nsample 32]
     python benchmarks/trust_calibration.py collect --data_dir data/calib_s3 --out C/s3.jsonl ...
     python benchmarks/trust_calibration.py analyse --calibration C/s2.jsonl \\
-        --validation C/s3.jsonl [--markdown docs/trust_table.md]
+        --validation C/s3.jsonl [--markdown docs/trust_table.md] [--viewpoints_only]
+
+A set made by ``make_sensor_tests`` carries ``test_models/viewpoints.txt``; then every pair
+whose two clouds have a viewpoint also records the free-space check (featnet_jax/free_space.py)
+of RANSAC's, ICP's and the distinct mode's transforms, and ``analyse --viewpoints_only`` fits
+and reports the rule for such pairs (``acceptance.TRUST_RULE_VIEWPOINTS``). ``--cache_tag``
+reuses the features cached for the same clouds under another folder name.
 
 Pairs of one set (every cell ``<sensor>/<scene>`` of make_sensor_tests, clouds already turned
 by a random yaw each):
