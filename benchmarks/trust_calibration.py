@@ -116,10 +116,13 @@ def read_viewpoints(path: str) -> dict[int, np.ndarray]:
     if not os.path.isfile(path):
         return {}
     out = {}
-    for line in Path(path).read_text().split("\n"):
+    for n, line in enumerate(Path(path).read_text().split("\n"), 1):
         if line.strip():
-            i, x, y, z = line.split()
-            out[int(i)] = np.array([float(x), float(y), float(z)])
+            try:
+                i, x, y, z = line.split()
+                out[int(i)] = np.array([float(x), float(y), float(z)])
+            except ValueError:
+                sys.exit(f"error: {path}:{n}: expected 'idx x y z', got {line.strip()!r}")
     return out
 
 

@@ -11,7 +11,8 @@ first, then the median of ``--runs`` warm runs per stage.
 scans seen from their frames' origins: no free-space check there).
 
 Prints one row per pair: each stage's median seconds, the checks (``distinct_mode`` +
-``dense_check``, ``free_space`` when both viewpoints are known) and their share of the whole; the last line is one JSON object.
+``dense_check``, ``free_space`` when both viewpoints are known) and their share of the whole;
+the last line is one JSON object.
 """
 from __future__ import annotations
 

@@ -222,7 +222,7 @@ def _evidence(answer, num_inliers, icp_inliers, num_matches, null_inliers, secon
     from RANSAC's estimate and how much dense fitness it gained (keypoints and dense clouds that
     disagree speak against either answer: on the held-out cells of docs/trust_calibration.md,
     ``register --icp`` under :data:`TRUST_RULE_VIEWPOINTS`, judging ICP's answer as its own
-    fixed point (no move) trusted 1.3 % of wrong answers, as measured 0.4 %)."""
+    fixed point (no move) trusted 1.3 % of wrong answers, as measured 0.5 %)."""
     if answer == "icp":
         num_inliers = icp_inliers
     return TrustEvidence(answer, int(num_inliers), int(num_matches), int(null_inliers),
@@ -313,9 +313,12 @@ TRUST_RULE_VIEWPOINTS: dict[str, float] | ScoredRule = ScoredRule(
     TrustScore(names=("inlier_excess", "mode_lead", "mode_ratio", "inlier_spread",
                       "spread_share", "fitness_gain", "icp_shift_m", "icp_shift_deg",
                       "free_space", "free_space_lead"),
-               mean=(35.38, 22.96, -0.5085, 6.255, 0.621, -0.01762, -0.9464, -2.594, -0.04433, 0.0577),
-               scale=(23.35, 22.04, 0.2396, 3.337, 0.261, 0.03913, 1.149, 3.465, 0.04702, 0.0933),
-               weights=(-0.01257, 0.1424, 0.6035, 1.103, 0.7137, 1.221, 1.896, 0.3159, 2.949, 1.54),
+               mean=(35.38, 22.96, -0.5085, 6.255, 0.621, -0.01762, -0.9464, -2.594,
+                     -0.04433, 0.0577),
+               scale=(23.35, 22.04, 0.2396, 3.337, 0.261, 0.03913, 1.149, 3.465, 0.04702,
+                      0.0933),
+               weights=(-0.01257, 0.1424, 0.6035, 1.103, 0.7137, 1.221, 1.896, 0.3159, 2.949,
+                        1.54),
                bias=-1.479, threshold=1.234))
 
 

@@ -10,8 +10,8 @@ the visibility check of map-merging and loop-closure verification, on two clouds
 sensor positions (a raw scan's own origin; ``test_models/viewpoints.txt`` of the simulator).
 
 :func:`depth_image` bins one cloud by direction from its viewpoint (azimuth x elevation cells of
-:data:`BIN_DEG`, 2 deg) and keeps the nearest return per cell, then the nearest over each cell's 3 x 3
-neighbourhood (a conservative free-space extent: a point near a depth edge is never counted
+:data:`BIN_DEG`, 2 deg) and keeps the nearest return per cell, then the nearest over each cell's
+3 x 3 neighbourhood (a conservative free-space extent: a point near a depth edge is never counted
 against the far side). :func:`violations` counts the points of another cloud that fall in
 observed cells more than :data:`MARGIN_M` + :data:`RELATIVE_MARGIN` x depth in front of that
 extent, beyond :data:`MIN_RANGE_M` (a sensor's blind zone sees nothing). :func:`free_space_check`

@@ -182,3 +182,16 @@ def test_viewpoint_flag():
             cases, json.loads(r.stdout.split("RESULT ")[-1])):
         assert got_code == code, (argv, got)
         assert (expect in got) if code else (got == expect), (argv, got)
+
+
+def test_calibration_reads_viewpoints_and_names_a_bad_line(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from trust_calibration import read_viewpoints
+    assert read_viewpoints(str(tmp_path / "absent.txt")) == {}
+    good = tmp_path / "viewpoints.txt"
+    good.write_text("0 1.0 2.0 0.5\n1 -1 0 0.25\n")
+    got = read_viewpoints(str(good))
+    assert sorted(got) == [0, 1] and np.allclose(got[1], [-1.0, 0.0, 0.25])
+    good.write_text("0 1.0 2.0 0.5\n1 nan-ish 0\n")
+    with pytest.raises(SystemExit, match=r"viewpoints.txt:2: expected 'idx x y z'"):
+        read_viewpoints(str(good))

@@ -17,10 +17,11 @@ The stored clouds are levelled whatever the mount's tilt: the tilt shapes what t
 Output, one folder per cell, ``out/<sensor>/<scene>/``: ``test_models/{idx}.bin`` (float32
 ``x y z nx ny nz``; pair ``i`` is clouds ``2i`` and ``2i + 1``), ``test_models/groundtruths.txt``
 (``T`` maps ``2i + 1`` into ``2i``'s frame), ``test_models/viewpoints.txt`` (``idx x y z``: where
-the sensor stood in each cloud's frame, metres; single-scan sensors only), ``cell.json`` (per pair: layout seed, spacing,
-mounts, point counts), :data:`CELL_SETTINGS` (written first) and ``COMPLETE`` (written last). A
-cell is seeded by ``[seed, scene, pair, ...]`` only: the cells of one scene share layouts, poses
-(per platform) and visits, whatever else is generated; a rerun skips finished cells.
+the sensor stood in each cloud's frame, metres; single-scan sensors only), ``cell.json`` (per
+pair: layout seed, spacing, mounts, point counts), :data:`CELL_SETTINGS` (written first) and
+``COMPLETE`` (written last). A cell is seeded by ``[seed, scene, pair, ...]`` only: the cells of
+one scene share layouts, poses (per platform) and visits, whatever else is generated; a rerun
+skips finished cells.
 """
 from __future__ import annotations
 
