@@ -60,6 +60,8 @@ def get_base_config() -> ml_collections.ConfigDict:
                                   # which the shipped weights were trained)
     c.anchor_as_positive = True   # an anchor may be its own positive (original: d < 5 m, itself
                                   # included; datasets/oxford.py sample_triplet)
+    c.balance = "none"            # anchors: "none" (each once an epoch, the original) or "group"
+                                  # (train/groups.txt's cells equally likely: the mixture)
 
     # Schedule. Phase lengths in epochs (over the training clouds) unless *_steps > 0.
     c.pretrain_epochs = 2.0       # phase 1 (paper Sec. 4)

@@ -78,7 +78,8 @@ def make_pipeline(config: ml_collections.ConfigDict, dataset, phase: str, proces
         crop_radius=float(config.crop_radius), rotate_1d=(phase == "full"),
         seed=int(config.seed) + PHASES.index(phase), prefetch=int(config.prefetch),
         num_threads=int(config.num_workers), augment_order=str(config.augment_order),
-        anchor_as_positive=bool(config.anchor_as_positive))
+        anchor_as_positive=bool(config.anchor_as_positive),
+        balance=str(config.get("balance", "none")))
     return TripletPipeline(dataset, pc)
 
 

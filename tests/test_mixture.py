@@ -140,6 +140,11 @@ def test_summary_counts(made, dataset):
     for cell in cells:
         sensor, scene = cell.split("/")
         assert sensor in SENSORS and scene in SCENES, cell
+    groups = dataset.train_groups        # train/groups.txt: each cloud's cell, train.txt order
+    assert len(groups) == dataset.num_train
+    assert dict(zip(*np.unique(groups, return_counts=True))) == cells
+    assert all(groups[i] == "sick_lms151/street" for i, r in enumerate(_rels(dataset))
+               if r.startswith("p"))
     single = [r for r in _rels(dataset) if r.startswith("r")]
     assert sorted({_route_visit(r) for r in single}) == [
         (f"r{u:04d}", v) for u in range(CFG.routes) for v in ("v0", "v1")]   # two visits each
@@ -456,3 +461,26 @@ def test_unfinished_mixture_says_how_to_resume(made, tmp_path):
             f"--out={partial}") in unfinished_message(partial)
     (partial / MARKER).write_text("{}")
     assert unfinished_message(partial) is None
+
+
+def test_generalist_config_balances_the_cells(dataset):
+    """configs/generalist.py: configs/mixture.py's fields and recipe, anchors balanced over the
+    cells (which the mixture's groups.txt makes possible), and its command."""
+    import sys
+
+    from configs import generalist
+    from configs import mixture as mixture_config
+    from featnet_jax.train_loop import make_pipeline
+
+    c, base = generalist.get_config(), mixture_config.get_config()
+    assert set(_flat(c)) == set(_flat(base))
+    assert c.balance == "group" and base.balance == "none"
+    assert c.init_from == base.init_from and c.loss == base.loss and c.model == base.model
+    p = make_pipeline(c, dataset, "full")                     # what experiments.train builds
+    assert p.config.balance == "group"
+    groups = dataset.train_groups[p.anchors]
+    drawn = dataset.train_groups[np.concatenate([p.epoch_anchors(e) for e in range(50)])]
+    shares = {g: np.mean(drawn == g) for g in np.unique(groups)}
+    assert max(shares.values()) - min(shares.values()) < 0.1, shares
+    doc = sys.modules[generalist.__name__].__doc__
+    assert "python -m experiments.train --config=configs/generalist.py" in doc

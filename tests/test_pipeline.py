@@ -65,6 +65,36 @@ def test_epoch_covers_anchors_and_triplet_rule(layout):
     assert all(pos in ds.positives(a) and pos != a for a, pos, _ in trip)
 
 
+def test_group_balance(layout, tmp_path):
+    """balance='group': each group equally likely whatever its size, its anchors uniform,
+    deterministic by (seed, epoch); without train/groups.txt a clear error."""
+    ds, _ = layout
+    with pytest.raises(DatasetError, match="balance='group' needs train/groups.txt"):
+        pl.TripletPipeline(ds, SMALL.replace(balance="group"))
+    with pytest.raises(DatasetError, match="balance 'cells': choose one of none, group"):
+        SMALL.replace(balance="cells")
+    root = tmp_path / "grouped"
+    write_train_layout(root)
+    n = OxfordDataset(root).num_train
+    labels = ["big"] * (n - 2) + ["small"] * 2             # one group of two clouds
+    (root / "train" / "groups.txt").write_text("\n".join(labels) + "\n")
+    grouped = OxfordDataset(root)
+    p = pl.TripletPipeline(grouped, SMALL.replace(balance="group"))
+    anchors = p.anchors
+    w = pl.group_weights(grouped, anchors)
+    small = np.isin(anchors, [n - 2, n - 1])
+    np.testing.assert_allclose([w[small].sum(), w[~small].sum()], [0.5, 0.5])
+    np.testing.assert_allclose(w[~small], w[~small][0])        # uniform within a group
+    drawn = np.concatenate([p.epoch_anchors(e) for e in range(400)])
+    share = np.isin(drawn, [n - 2, n - 1]).mean()
+    assert abs(share - 0.5) < 0.03, share                        # plain order: 2 / n
+    np.testing.assert_array_equal(p.epoch_anchors(3),
+                                  pl.TripletPipeline(OxfordDataset(root), p.config).epoch_anchors(3))
+    (root / "train" / "groups.txt").write_text("big\n")
+    with pytest.raises(DatasetError, match=rf"groups.txt: 1 labels .* for the {n} clouds"):
+        OxfordDataset(root).train_groups
+
+
 def test_anchor_as_own_positive(layout):
     """With the original's rule some triplets pair a cloud with itself; both copies are
     downsampled and augmented independently, and T_pos_to_anchor still maps one onto the other."""

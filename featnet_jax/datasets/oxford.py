@@ -8,6 +8,9 @@ Layout under ``root`` (REFERENCE.md "Data formats", docs/ARCHITECTURE.md "Datase
 * ``train/poses.txt`` (simulator only, optional): a header, then ``idx`` + 12 numbers, the
   row-major 3x4 exact pose of the cloud's local frame in the world (enables pose supervision).
 * ``train/metadata.txt`` (optional): a header, then ``idx x y z`` noisy positions.
+* ``train/groups.txt`` (optional; the training mixture writes it): one label a line, in
+  ``train.txt``'s order, e.g. ``vlp16/parking_garage``: the sensor x scene cell of each cloud,
+  for sampling balanced over cells (``PipelineConfig.balance``).
 * ``clusters/filenames.txt``: a header, then one line per pair whose last token is 1 (matching)
   or 0 (non-matching), e.g. ``0_0.bin 0_1.bin 1``; clusters ``clusters/{i}_{0,1}.bin`` named
   from the pair's line number (as the original), centred at the origin, 4 m radius.
@@ -33,6 +36,8 @@ from featnet_jax.geometry import make_transform, quat_to_matrix
 
 #: A quaternion whose norm differs from 1 by more than this is rejected (groundtruths.txt).
 QUAT_NORM_TOLERANCE = 1e-2
+#: Optional per-cloud group labels under ``train/`` (see the module docstring).
+GROUPS_FILE = "groups.txt"
 GROUNDTRUTH_HEADER = ("idx1", "idx2", "t_1", "t_2", "t_3", "q_1", "q_2", "q_3", "q_4")
 
 
@@ -368,6 +373,23 @@ class OxfordDataset:
     @property
     def has_poses(self) -> bool:
         return self.train_poses is not None
+
+    @property
+    def train_groups(self) -> np.ndarray | None:
+        """``(N,)`` str labels of the clouds' groups (sensor x scene cells) from
+        ``train/groups.txt``, or None without it; ``DatasetError`` when its line count is not
+        ``train.txt``'s."""
+        p = self.train_dir / GROUPS_FILE
+        if not p.is_file():
+            return None
+        labels = [ln.strip() for ln in p.read_text().splitlines()]
+        while labels and not labels[-1]:
+            labels.pop()
+        if len(labels) != self.num_train or not all(labels):
+            raise DatasetError(f"{p}: {len(labels)} labels (blank ones: "
+                               f"{sum(not x for x in labels)}) for the {self.num_train} clouds "
+                               "of train.txt; one non-blank label a cloud")
+        return np.asarray(labels)
 
     def train_positions(self) -> np.ndarray | None:
         """``(N, 3)`` noisy positions from ``train/metadata.txt`` or None."""

@@ -11,6 +11,11 @@ axis). ``PipelineConfig.augment_order="rigid_then_jitter"`` keeps this project's
 Triplets (:meth:`OxfordDataset.sample_triplet`): as in the original, an anchor may be its own
 positive (``PipelineConfig.anchor_as_positive``).
 
+Balance (``PipelineConfig.balance``): ``"none"`` (the original) visits every anchor once an
+epoch; ``"group"`` draws an epoch's anchors with replacement, each group of the dataset's
+``train_groups`` (the training mixture's sensor x scene cells) equally likely and the anchors
+of a group uniformly, so that a cell of 20 clouds is seen as often as one of 200.
+
 The rigid part of the augmentation of every cloud is tracked, so that with exact poses
 (``train/poses.txt``, simulator only) the batch carries ``T_pos_to_anchor``, the transform mapping
 augmented positive points into the augmented anchor frame:
@@ -40,6 +45,8 @@ from featnet_jax.geometry import make_transform, rotation_z
 
 #: Orders of the augmentations (``PipelineConfig.augment_order``); the first is the default.
 AUGMENT_ORDERS = ("original", "rigid_then_jitter")
+#: Anchor sampling (``PipelineConfig.balance``); the first is the default.
+BALANCES = ("none", "group")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +69,8 @@ class PipelineConfig:
         among them). The two differ in the random draws and in whether the jitter is rotated.
       anchor_as_positive: the anchor itself is one of its positive candidates (the original's
         d < 5 m includes d = 0); False: only the other clouds of its positives.
+      balance: ``"none"`` (each anchor once an epoch) or ``"group"`` (groups of the dataset's
+        ``train_groups`` equally likely; see the module docstring).
       seed: seed of the anchor order, triplet sampling and augmentations.
       prefetch: batches computed ahead in background threads.
       num_threads: background threads.
@@ -82,6 +91,7 @@ class PipelineConfig:
     rotate_1d: bool = False
     augment_order: str = "original"
     anchor_as_positive: bool = True
+    balance: str = "none"
     seed: int = 0
     prefetch: int = 4
     num_threads: int = 2
@@ -91,6 +101,8 @@ class PipelineConfig:
         if self.augment_order not in AUGMENT_ORDERS:
             raise DatasetError(f"augment_order {self.augment_order!r}: choose one of "
                                f"{', '.join(AUGMENT_ORDERS)}")
+        if self.balance not in BALANCES:
+            raise DatasetError(f"balance {self.balance!r}: choose one of {', '.join(BALANCES)}")
 
     def replace(self, **kwargs) -> "PipelineConfig":
         return dataclasses.replace(self, **kwargs)
@@ -197,6 +209,23 @@ def relative_transform(P_anchor: np.ndarray, P_positive: np.ndarray, A_anchor: n
 
 # ---- the pipeline ------------------------------------------------------------------------
 
+def group_weights(dataset: TrainingDataset, anchors: np.ndarray) -> np.ndarray:
+    """Sampling probabilities of ``anchors`` ``(A,)`` that make each group of
+    ``dataset.train_groups`` equally likely and its anchors uniform: ``(A,)`` float64, sum 1.
+
+    Raises:
+      DatasetError: the dataset has no groups (``train/groups.txt``), naming its root.
+    """
+    groups = getattr(dataset, "train_groups", None)
+    if groups is None:
+        raise DatasetError(f"{dataset.root}: balance='group' needs train/groups.txt (a label a "
+                           "cloud; experiments.make_mixture writes it); use balance='none'")
+    labels = np.asarray(groups)[anchors]
+    _, inverse, counts = np.unique(labels, return_inverse=True, return_counts=True)
+    w = 1.0 / (counts[inverse] * len(counts))
+    return w / w.sum()
+
+
 class TripletPipeline:
     """Batches of B triplets from a :class:`~featnet_jax.datasets.base.TrainingDataset`.
 
@@ -217,6 +246,8 @@ class TripletPipeline:
                 f"{dataset.root}: only {len(self.anchors)} training clouds have both a positive "
                 f"and a negative; a batch needs {config.batch_size}")
         self.steps_per_epoch = len(self.anchors) // config.batch_size
+        self.anchor_weights = (None if config.balance == "none"
+                               else group_weights(dataset, self.anchors))
         poses = dataset.train_poses
         self.poses = None if poses is None else np.asarray(poses, dtype=np.float64)
         self._cloud = lru_cache(maxsize=config.cache_size)(self._load_cropped)
@@ -236,8 +267,12 @@ class TripletPipeline:
         return out
 
     def epoch_anchors(self, epoch: int) -> np.ndarray:
-        """Anchor order of ``epoch``: ``(A,)`` int64, a permutation seeded by (seed, epoch)."""
-        return np.random.default_rng([self.config.seed, epoch, 0x5EED]).permutation(self.anchors)
+        """Anchors of ``epoch``: ``(A,)`` int64 seeded by (seed, epoch): a permutation, or with
+        ``balance="group"`` a draw with replacement by :func:`group_weights`."""
+        rng = np.random.default_rng([self.config.seed, epoch, 0x5EED])
+        if self.anchor_weights is None:
+            return rng.permutation(self.anchors)
+        return rng.choice(self.anchors, size=len(self.anchors), p=self.anchor_weights)
 
     def _item_rng(self, epoch: int, slot: int) -> np.random.Generator:
         return np.random.default_rng([self.config.seed, epoch, slot])

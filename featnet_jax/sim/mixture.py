@@ -33,6 +33,7 @@ from typing import Sequence
 import numpy as np
 from tqdm import tqdm
 
+from featnet_jax.datasets.oxford import GROUPS_FILE
 from featnet_jax.errors import DatasetError, UserError
 from featnet_jax.io import write_bin
 from featnet_jax.sim import clouds, generate, layouts
@@ -329,6 +330,8 @@ def make_mixture(out: str | os.PathLike, cfg: MixtureConfig = MixtureConfig(), s
     poses = np.tile(np.eye(4), (len(centres), 1, 1))
     poses[:, :3, 3] = centres
     layouts.write_train_index(os.path.join(out, "train"), rels, noisy, poses)
+    layouts.write_text(os.path.join(out, "train", GROUPS_FILE),
+                       [f"{r['sensor']}/{r['scene']}" for r in recs for _ in r["rels"]])
     labels = _cluster_pairs(out, seed, cfg, recs)
     layouts.write_cluster_index(os.path.join(out, "clusters", "filenames.txt"), labels)
     counts: dict = {}
