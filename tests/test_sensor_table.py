@@ -161,6 +161,38 @@ def test_compare_paired_tests_match_pairs():
         st.pair_records([{**_rows("ours", [True], [1], [2])[0], "success": "maybe"}], "ours")
 
 
+def test_ours_against_the_other_methods_of_the_root():
+    """Each row sets ours against every other method of the root: the precision ratio of
+    the row's figures and McNemar on the same pairs of its cells."""
+    sa, sb = [True] * 8 + [False] * 2, [True] * 3 + [False] * 7         # ours only 5, FPFH 0
+    ov = [20] * 10
+    street = _rows("ours", sa, [8] * 10, ov) + _rows("iss_fpfh", sb, [4] * 10, ov)
+    corr = (_rows("ours", [True, False], [3, 1], [10, 10])
+            + _rows("iss_fpfh", [False, True], [1, 1], [10, 10]))
+    mine = [dataclasses.replace(CELLS[0], pairs=street), CELLS[1],
+            dataclasses.replace(CELLS[2], pairs=corr)]
+    t = st.sensor_table(mine, ["ours", "iss_fpfh"], seed=1)
+    json.dumps(t)
+    cell = t["cells"][0]["against"]["iss_fpfh"]
+    assert cell["precision_ratio"] == pytest.approx(0.08 / 0.05)
+    ref = mcnemar(sa, sb)
+    assert cell["paired"]["mcnemar"] == {"b_only": 0, "a_only": 5,
+                                         "p_value": pytest.approx(ref.p_value)}
+    assert t["cells"][1]["against"]["iss_fpfh"]["paired"] is None        # no pairs.csv
+    assert t["cells"][1]["against"]["iss_fpfh"]["precision_ratio"] is None  # ours: no figure
+    vlp = t["sensors"][0]["against"]["iss_fpfh"]
+    assert vlp["precision_ratio"] == pytest.approx(
+        t["sensors"][0]["methods"]["ours"]["precision_1m"]
+        / t["sensors"][0]["methods"]["iss_fpfh"]["precision_1m"])
+    mean = t["mean"]["against"]["iss_fpfh"]["paired"]
+    assert mean["pairs"] == 12 and (mean["mcnemar"]["a_only"], mean["mcnemar"]["b_only"]) == (6, 1)
+    assert "against" not in st.sensor_table(mine, ["ours"])["mean"]
+    md = st.table_markdown(t, "T")
+    assert "ours vs iss_fpfh: McNemar p (ours only vs iss_fpfh only)" in md
+    row = next(ln for ln in md.splitlines() if ln.startswith("| vlp16 | street |"))
+    assert row.endswith(f"| {ref.p_value:.3f} (5 vs 0) | 1.60x |")
+
+
 def test_settings_differences():
     old = {"max_pairs": None, "seed": 0, "wall_s": 12.0, "methods": ["ours"]}
     assert st.settings_differences(old, {"max_pairs": None, "seed": 0, "wall_s": 3.0,

@@ -19,7 +19,8 @@ Every success rate carries its Wilson 95 % interval (``success_ci``,
 ``ours`` on the same pairs, matched by (cell, pair, trial) from each cell's ``pairs.csv`` rows
 (:attr:`CellResults.pairs`): McNemar's exact test on success and a paired bootstrap of the
 difference of pooled precision @1 m (``correct_1m`` / ``n_overlap``); a pooled row pools the
-matched pairs of its cells.
+matched pairs of its cells. ``ours`` is also set against each other method of the same root
+(ISS + FPFH): McNemar on the same pairs and the ratio of the two precisions @1 m.
 """
 from __future__ import annotations
 
@@ -227,6 +228,21 @@ def _comparison(mine: Sequence[CellResults], other: Mapping[tuple[str, str], Cel
             "paired": paired}
 
 
+def _against(group: Sequence[CellResults], figs: Mapping[str, Figures | None], method: str,
+             seed: int) -> dict[str, Any]:
+    """:data:`COMPARED_METHOD` against ``method`` of the same root over ``group``: the ratio
+    of their precision @1 m (the row's figures; None where either is missing or ``method``'s
+    is 0) and :func:`paired_tests` of the two on the same pairs (``paired``)."""
+    a, b = figs.get(COMPARED_METHOD), figs.get(method)
+    pa = None if a is None else _value(a.get("precision_1m"))
+    pb = None if b is None else _value(b.get("precision_1m"))
+    ratio = pa / pb if pa is not None and pb else None
+    records = [(pair_records(c.pairs, COMPARED_METHOD), pair_records(c.pairs, method))
+               for c in group]
+    paired = paired_tests([r for r in records if r[0] and r[1]], seed)
+    return {"precision_ratio": ratio, "paired": paired}
+
+
 def sensor_table(cells: Sequence[CellResults], methods: Sequence[str],
                  compare: Sequence[CellResults] | None = None, seed: int = 0) -> dict[str, Any]:
     """The table of the cells of an output root.
@@ -246,7 +262,10 @@ def sensor_table(cells: Sequence[CellResults], methods: Sequence[str],
       (count compared), "mine", "other" (figures of the compared method over those cells),
       "verdict", "paired"}`` (:func:`verdict`, :func:`paired_tests` of this root's against the
       other's, None without per-pair records); a pooled row compares only the cells both roots
-      have. Figures carry ``num_success`` and ``success_ci`` (:func:`method_figures`).
+      have. Figures carry ``num_success`` and ``success_ci`` (:func:`method_figures`). With
+      :data:`COMPARED_METHOD` and other methods in ``methods``, every row also has
+      ``against``: ``{method: {"precision_ratio", "paired"}}`` (:func:`_against`: ours on the
+      same pairs as each other method of this root).
     """
     cells = list(cells)
     by_cell = None
@@ -260,6 +279,9 @@ def sensor_table(cells: Sequence[CellResults], methods: Sequence[str],
         figs = {m: combine([method_figures(c.results, m) for c in group]) for m in methods}
         pairs = next((f["num_pairs"] for f in figs.values() if f is not None), 0)
         out: dict[str, Any] = {"num_pairs": pairs, "methods": figs}
+        if COMPARED_METHOD in methods and len(methods) > 1:
+            out["against"] = {m: _against(group, figs, m, seed) for m in methods
+                              if m != COMPARED_METHOD}
         if by_cell is not None:
             out["compare"] = _comparison(group, by_cell, combine, seed)
         return out
@@ -339,6 +361,10 @@ def table_markdown(table: Mapping[str, Any], title: str, compare_label: str | No
     methods = table["methods"]
     has_compare = "compare" in table["mean"]
     heads = [f"{m} {KEY_HEADINGS[k][0]}" for m in methods for k in TABLE_KEYS]
+    others = list(table["mean"].get("against", {}))
+    for m in others:
+        heads += [f"{COMPARED_METHOD} vs {m}: McNemar p ({COMPARED_METHOD} only vs {m} only)",
+                  f"prec@1m {COMPARED_METHOD} / {m}"]
     if has_compare:
         heads += [f"{compare_label} {COMPARED_METHOD} {KEY_HEADINGS[k][0]}" for k in TABLE_KEYS]
         heads.append(f"{COMPARED_METHOD} vs {compare_label}")
@@ -347,6 +373,10 @@ def table_markdown(table: Mapping[str, Any], title: str, compare_label: str | No
 
     def body(r: Mapping[str, Any], cells: int) -> list[str]:
         out = [f for m in methods for f in _figure_cells(r["methods"][m])]
+        for m in others:
+            against = r["against"][m]
+            ratio = against["precision_ratio"]
+            out += [_paired_cells(against)[0], "n/a" if ratio is None else f"{ratio:.2f}x"]
         if has_compare:
             out += (_figure_cells(r["compare"]["other"]) + [_verdict_text(r["compare"], cells)]
                     + _paired_cells(r["compare"]))
@@ -373,6 +403,10 @@ def table_markdown(table: Mapping[str, Any], title: str, compare_label: str | No
               "the row's pairs (none for the mean over cells); iter: RANSAC iterations, mean "
               "over pairs; prec@1m: share of keypoint matches within 1 m (paper Fig. 4). Pooled "
               "rows weight each cell by its pairs; n/a: no figure."]
+    if others:
+        lines += [f"{COMPARED_METHOD} vs another method of this root, on the same pairs: "
+                  "McNemar's exact p on success, with the pairs only one of the two "
+                  "registered; prec@1m ratio: the row's two precisions @1 m divided."]
     if has_compare:
         lines += [f"{COMPARED_METHOD} vs {compare_label}: better / worse by the success rate, "
                   "ties by prec@1m (pp: percentage points); pooled rows over the cells both "
