@@ -173,11 +173,15 @@ def pair_record(cache: CloudCache, src: tuple[str, int], tgt: tuple[str, int],
 
 def collect(args) -> None:
     variables, config, wname = load_model(args.checkpoint, args.weights)
-    config = inference_config(config, detector_nsample=args.detector_nsample,
+    config = inference_config(config, nms_radius=args.nms_radius,
+                              max_keypoints=args.max_keypoints,
+                              detector_nsample=args.detector_nsample,
                               detector_stride=args.detector_stride)
     rcfg = RansacConfig()
     tag = f"{args.cache_tag or Path(args.data_dir).name}_{args.weights or 'default'}_s" \
           f"{config.detector_stride}n{config.detector_nsample}"
+    if args.max_keypoints is not None or args.nms_radius is not None:   # the default keeps
+        tag += f"_m{config.max_keypoints}r{config.nms_radius:g}"       # its earlier caches
     cache = CloudCache(args.data_dir, args.cache_dir, variables, config, tag)
     cells = cells_of(args.data_dir)
     if not cells:
@@ -222,7 +226,9 @@ def collect(args) -> None:
             cell = s[0]
             rec.update({"class": cls, "cell": cell, "sensor": cell.split("/")[0],
                         "scene": cell.split("/")[1], "set": Path(args.data_dir).name,
-                        "weights": wname, "detector_stride": config.detector_stride,
+                        "weights": wname, "max_keypoints": config.max_keypoints,
+                        "nms_radius": config.nms_radius,
+                        "detector_stride": config.detector_stride,
                         "detector_nsample": config.detector_nsample})
             fh.write(json.dumps(rec) + "\n")
             fh.flush()
@@ -247,6 +253,9 @@ def main(argv=None) -> None:
     c.add_argument("--same_scene", type=int, default=24, help="pairs per cell")
     c.add_argument("--cross_scene", type=int, default=24, help="pairs per cell")
     c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--max_keypoints", type=int, default=None, help="M (default: the weights')")
+    c.add_argument("--nms_radius", type=float, default=None, help="r_nms, m (default: the "
+                   "weights')")
     c.add_argument("--detector_stride", type=int, default=None)
     c.add_argument("--detector_nsample", type=int, default=None)
     a = sub.add_parser("analyse", help="fit the rule on one set, report another")
