@@ -11,8 +11,9 @@ configs/mixture.py's recipe (the shipped weights' ``weak+pose`` loss, ``match`` 
 every cell of the mixture equally likely (``balance="group"``, ``train/groups.txt``; plain
 sampling follows the cells' cloud counts, 12-270 clouds a cell in the default preset), 4,000
 steps of cosine decay from 3e-4 to 5 %, checkpoints every 50 steps (a killed run resumes from
-the last) and validation FPR@95 on 500 of the mixture's cluster pairs every 500. Candidates are chosen on the
-validation per-sensor cells (``make_sensor_tests --seed=1``), never on the test cells.
+the last) and validation FPR@95 on 500 of the mixture's cluster pairs every 500. Candidates are
+chosen on the validation per-sensor cells (``make_sensor_tests --seed=1``), never on the test
+cells.
 """
 from __future__ import annotations
 
