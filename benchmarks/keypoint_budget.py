@@ -19,9 +19,10 @@ scored by the protocol's own ``register_and_score`` with the RANSAC key of metho
 the fixed budget M = 1024, r = 0.5 m gives experiments.evaluate's figures. ``--check`` (default
 on) compares the first cloud's cached keypoints at that budget with detect_and_describe.
 
-Budgets: the fixed grid ``--grid_keypoints`` x ``--grid_radii``, and the rules ``area``,
-``spacing`` (featnet_jax.keypoint_budget.keypoint_budget) and ``probability``
-(probability_budget at ``--probability_level``). A pair's two clouds each get their own budget;
+Budgets: the fixed grid ``--grid_keypoints`` x ``--grid_radii``, and the rules named by
+``--rules`` (all three unless told): ``area``, ``spacing``
+(featnet_jax.keypoint_budget.keypoint_budget) and ``probability`` (probability_budget at
+``--probability_level``). A pair's two clouds each get their own budget;
 features of both are padded to the same row count (a power of two, at least the larger M; the
 padding rows are masked and change nothing).
 
@@ -152,7 +153,7 @@ def budgets_of(args) -> dict[str, object]:
     for m in args.grid_keypoints:
         for r in args.grid_radii:
             out[f"M={m} r={r:g}"] = Budget(m, r)
-    for rule in RULES:
+    for rule in args.rules:
         out[rule] = rule
     return out
 
@@ -199,9 +200,15 @@ def main(argv=None) -> None:
                     default=[512, 1024, 2048])
     ap.add_argument("--grid_radii", type=lambda s: [float(x) for x in s.split(",")],
                     default=[0.25, 0.5, 1.0])
+    ap.add_argument("--rules", type=lambda s: [x for x in s.split(",") if x],
+                    default=list(RULES),
+                    help=f"budgets chosen from the cloud, comma-separated from {RULES}; '' for none")
     ap.add_argument("--probability_level", type=float, default=PROBABILITY_LEVEL)
     ap.add_argument("--check", action=argparse.BooleanOptionalAction, default=True)
     args = ap.parse_args(argv)
+    if set(args.rules) - set(RULES):
+        sys.exit(f"error: --rules: unknown {sorted(set(args.rules) - set(RULES))}; "
+                 f"known: {', '.join(RULES)}")
     if min(args.grid_radii) < MIN_NMS_RADIUS:
         sys.exit(f"error: --grid_radii: the cache describes NMS survivors at >= "
                  f"{MIN_NMS_RADIUS} m only")
