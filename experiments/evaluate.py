@@ -25,6 +25,11 @@ Examples:
   python -m experiments.evaluate --dataset=example \\
       --data_dir=example_data --output_dir=out/example --trials=30
 
+  # The same pair with another keypoint budget, set against the first run trial by trial
+  # (McNemar on success, a paired bootstrap of precision @1 m; OUT/compare.json)
+  python -m experiments.evaluate --dataset=example --data_dir=example_data \
+      --output_dir=out/example_r035 --methods=ours --nms_radius=0.35 --compare=out/example
+
   # KITTI (layout written by experiments.prepare_kitti)
   python -m experiments.evaluate --dataset=kitti --data_dir=data/kitti_test --output_dir=out/kitti
 
@@ -34,6 +39,8 @@ Examples:
 """
 from __future__ import annotations
 
+import csv
+import json
 import os
 import time
 import warnings
@@ -45,7 +52,7 @@ from experiments._cli import (define_model_flags, inference_config_from_flags, p
 from featnet_jax.config import FeatNetConfig, ransac_config
 from featnet_jax.datasets import get_dataset
 from featnet_jax.errors import UserError
-from featnet_jax.evaluation import protocol, report
+from featnet_jax.evaluation import protocol, report, sensor_table
 from featnet_jax.evaluation.baselines import METHODS, NEEDS_MODEL
 from featnet_jax.pretrained import load_model
 
@@ -74,10 +81,45 @@ define_model_flags()
 flags.DEFINE_float("ransac_threshold", 1.0, "RANSAC inlier threshold, metres.")
 flags.DEFINE_integer("ransac_max_iterations", 10_000, "RANSAC iteration cap.")
 flags.DEFINE_bool("progress", True, "Show a progress bar.")
+flags.DEFINE_string("compare", None, "Output folder of an earlier registration run on the same "
+                    "pairs and trials: this run's `ours` is set against its `ours` trial by trial "
+                    "(McNemar's exact p on success, a paired-bootstrap 95 % interval of the "
+                    "precision @1 m difference), printed and written to OUT/compare.json.")
 
 
 def _methods(valid):
     return parse_methods(FLAGS.methods, valid, "--methods")
+
+
+def _read_pairs_csv(path: str) -> list[dict[str, str]]:
+    """The rows of an evaluation's ``pairs.csv``; UserError naming the file when unreadable."""
+    try:
+        with open(path, newline="") as fh:
+            return list(csv.DictReader(fh))
+    except FileNotFoundError:
+        raise UserError(f"--compare: {path}: no such file (an output folder of a registration "
+                        "run of experiments.evaluate has one)") from None
+    except (OSError, csv.Error, UnicodeDecodeError) as e:
+        raise UserError(f"--compare: {path}: not readable as CSV ({e})") from None
+
+
+def compare_runs(mine_csv: str, other_csv: str, seed: int = 0) -> dict | None:
+    """``ours`` of two runs' ``pairs.csv`` set side by side (sensor_table.paired_rows: this
+    run A, the other B)."""
+    return sensor_table.paired_rows(_read_pairs_csv(mine_csv), _read_pairs_csv(other_csv),
+                                    seed=seed)
+
+
+def compare_line(paired: dict | None, other: str) -> str:
+    """One line of :func:`compare_runs`' figures for the terminal."""
+    if paired is None:
+        return f"against {other}: no trial of `ours` in both runs"
+    m, pr = paired["mcnemar"], paired["precision"]
+    prec = ("n/a" if None in (pr["difference"], pr["lo"], pr["hi"], pr["p"]) else
+            f"{100 * pr['difference']:+.2f} pp [{100 * pr['lo']:+.2f}, {100 * pr['hi']:+.2f}], "
+            f"p {pr['p']:.3f}")
+    return (f"against {other} ({paired['pairs']} trials): success McNemar p {m['p_value']:.3f} "
+            f"({m['a_only']} only here vs {m['b_only']} only there); precision @1 m {prec}")
 
 
 def main(argv):
@@ -89,6 +131,12 @@ def main(argv):
         raise UserError("pass --data_dir (dataset folder) and --output_dir (results folder)")
     if FLAGS.max_pairs is not None and FLAGS.max_pairs < 1:
         raise UserError("--max_pairs must be >= 1")
+    if FLAGS.compare is not None:
+        if FLAGS.task != "registration":
+            raise UserError("--compare sets two registration runs side by side; not with "
+                            "--task=descriptors")
+        other_csv = os.path.join(FLAGS.compare, "pairs.csv")
+        _read_pairs_csv(other_csv)   # a missing or broken file fails before the evaluation
     dataset = get_dataset(FLAGS.dataset, FLAGS.data_dir)
     os.makedirs(FLAGS.output_dir, exist_ok=True)
     out = lambda name: os.path.join(FLAGS.output_dir, name)  # noqa: E731
@@ -128,6 +176,11 @@ def main(argv):
     print(report.write_registration_report(FLAGS.output_dir, results, setting_dict))
     files = ("results.json", "results.md", "pairs.csv", "precision.png")
     print(f"written: {', '.join(out(f) for f in files)} ({wall:.1f} s)")
+    if FLAGS.compare is not None:
+        paired = compare_runs(out("pairs.csv"), other_csv, FLAGS.seed)
+        print(compare_line(paired, FLAGS.compare))
+        with open(out("compare.json"), "w") as fh:
+            json.dump({"other": FLAGS.compare, "paired": paired}, fh, indent=1)
     return 0
 
 

@@ -190,6 +190,8 @@ def test_evaluate_errors(layout, tmp_path):
         ([f"--data_dir={layout}", o, "--dataset=example"], ["oxford_270.bin", "missing"]),
         ([f"--data_dir={layout}", o, "--task=descriptors", "--methods=fpfh",
           "--dataset=kitti", "--max_pairs=0"], ["--max_pairs"]),
+        ([f"--data_dir={layout}", o, f"--compare={tmp_path / 'nowhere'}"],
+         ["--compare", "nowhere", "pairs.csv", "no such file"]),
     ]
     r = subprocess.run([sys.executable, "-c", ERROR_DRIVER,
                         json.dumps([["--dataset=synthetic"] + a for a, _ in cases])], cwd=REPO,

@@ -193,6 +193,24 @@ def test_ours_against_the_other_methods_of_the_root():
     assert row.endswith(f"| {ref.p_value:.3f} (5 vs 0) | 1.60x |")
 
 
+def test_paired_rows_of_two_runs():
+    """Two runs of one pair set (experiments.evaluate --compare): ours matched by (pair,
+    trial), other methods and unmatched trials left out, the figures of McNemar and the
+    bootstrap on the matched trials; None when a run has no ours."""
+    sa, sb = [True] * 6 + [False] * 4, [True] * 4 + [False] * 6     # A only 2, B only 0
+    ca, cb, ov = [6, 7, 5, 6, 7, 5, 1, 2, 1, 1], [5, 5, 5, 5, 4, 4, 1, 1, 1, 1], [15] * 10
+    a = _rows("ours", sa, ca, ov) + _rows("iss_fpfh", [True] * 10, [15] * 10, ov)
+    b = _rows("ours", sb, cb, ov) + _rows("ours", [True], [15], [15], trial=7)
+    got = st.paired_rows(a, b, seed=3)
+    assert got["pairs"] == 10
+    ref = mcnemar(sa, sb)
+    assert got["mcnemar"] == {"b_only": 0, "a_only": 2, "p_value": pytest.approx(ref.p_value)}
+    d, lo, hi, p = paired_bootstrap_precision(ca, ov, cb, ov, np.random.default_rng(3))
+    assert got["precision"] == pytest.approx({"difference": d, "lo": lo, "hi": hi, "p": p})
+    assert d == pytest.approx((sum(ca) - sum(cb)) / 150)
+    assert st.paired_rows(a, _rows("iss_fpfh", sb, cb, ov)) is None
+
+
 def test_settings_differences():
     old = {"max_pairs": None, "seed": 0, "wall_s": 12.0, "methods": ["ours"]}
     assert st.settings_differences(old, {"max_pairs": None, "seed": 0, "wall_s": 3.0,

@@ -212,6 +212,17 @@ def paired_tests(pairs: Sequence[tuple[Mapping, Mapping]], seed: int = 0,
                           (("difference", diff), ("lo", lo), ("hi", hi), ("p", p))}}
 
 
+def paired_rows(rows_a: Sequence[Mapping[str, Any]], rows_b: Sequence[Mapping[str, Any]],
+                method: str = COMPARED_METHOD, seed: int = 0) -> dict[str, Any] | None:
+    """Two runs of one pair set (``pairs.csv`` rows of each, e.g. two ``experiments.evaluate``
+    runs of the real example pair's 30 trials) compared on ``method``: :func:`paired_tests` of
+    A against B over the (pair, trial) both have; None when either has no record of it."""
+    a, b = pair_records(rows_a, method), pair_records(rows_b, method)
+    if not a or not b:
+        return None
+    return paired_tests([(a, b)], seed)
+
+
 def _comparison(mine: Sequence[CellResults], other: Mapping[tuple[str, str], CellResults],
                 combine, seed: int) -> dict[str, Any]:
     """``combine`` of :data:`COMPARED_METHOD` over the cells of ``mine`` that ``other`` has too,
