@@ -13,6 +13,12 @@ the per-sensor simulator (featnet_jax.sim.sensor_tests.scan_pair) and registered
   ``TRUST_RULE_VIEWPOINTS``): two garage pairs registered a bay off that the rule without
   viewpoints trusts, refused because the answer puts 9 % or more of the points where the other
   sensor saw through; the hall pair still trusted.
+
+The cases were drawn from the calibration set's records at the keypoint budget the rule was
+calibrated with, r_nms 0.5 m (:data:`CASE_NMS_RADIUS`); the shipped default's budget is 0.3 m
+since issue 28, under which some of these pairs register correctly (the garage pair 8 of the
+HDL-32E) or are refused for another reason. The rule, not the budget, is what is pinned, so the
+cases are registered at the budget they were drawn at.
 """
 from __future__ import annotations
 
@@ -21,6 +27,7 @@ import pytest
 
 from featnet_jax import pipeline
 from featnet_jax.acceptance import TRUST_RULE, trust_failure
+from featnet_jax.config import inference_config
 from featnet_jax.evaluation.metrics import is_success
 from featnet_jax.geometry import rre_deg, rte
 from featnet_jax.preparation import Preparation
@@ -29,6 +36,8 @@ from featnet_jax.sim.sensor_tests import SENSOR_TEST_MATRIX, scan_pair
 
 #: World seed of the calibration set these cases come from.
 SEED = 2
+#: r_nms (metres) of the records the cases were drawn from (the default budget before issue 28).
+CASE_NMS_RADIUS = 0.5
 
 
 def _cell(name: str):
@@ -48,7 +57,8 @@ def _truth(cell: str, pair: int) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def model():
-    return load_default()
+    variables, config = load_default()
+    return variables, inference_config(config, nms_radius=CASE_NMS_RADIUS)
 
 
 def _register(model, src, tgt):
@@ -119,3 +129,29 @@ def test_correct_hall_pair_is_trusted_with_its_viewpoints(model):
     T = _truth(cell, pair)
     assert is_success(rte(r.transform, T), rre_deg(r.transform, T))
     assert r.trust.free_space < 0.05 and r.success and r.failure is None
+
+
+@pytest.fixture(scope="module")
+def default_model():
+    return load_default()
+
+
+@pytest.mark.parametrize("cell,pair,correct,why", [
+    ("vlp16/parking_garage", 4, True, None),
+    ("vlp16/parking_garage", 5, False, "the other sensor saw through"),     # a bay off
+    ("hdl64e/parking_garage", 5, False, "a second, distinct RANSAC answer"),
+])
+def test_cases_at_the_default_budget(default_model, cell, pair, correct, why):
+    """Garage pairs of the same set at the shipped default's own budget (r_nms 0.3 m): a correct
+    answer trusted, and two wrong ones that the count-only rule would trust (inlier excess 39
+    and 99) refused, one by the free space of the scans' own frames, one by a second RANSAC
+    answer as strong as the best."""
+    assert default_model[1].nms_radius == pytest.approx(0.3)
+    r = _register(default_model, _cloud(cell, 2 * pair + 1), _cloud(cell, 2 * pair))
+    T = _truth(cell, pair)
+    assert is_success(rte(r.transform, T), rre_deg(r.transform, T)) == correct
+    assert r.trust.statistic("inlier_excess") >= TRUST_RULE["inlier_excess"]
+    if correct:
+        assert r.success and r.failure is None
+    else:
+        assert not r.success and why in r.failure and "\n" not in r.failure
