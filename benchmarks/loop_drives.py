@@ -9,6 +9,8 @@ loop_closure``'s defaults; cached features and edges are reused, so a rerun afte
 on), and one row per run is printed as a Markdown table: scans, candidates, trusted edges, wrong
 trusted edges, true revisits closed, odometry and optimised APE (evo, SE(3)-aligned) and their
 ratio, and the cost per scan and per candidate. ``--json`` also writes the rows.
+``--nms_radius`` runs the default weights at another r_nms (metres; the figures of README were
+measured at 0.5 m, the default before issue 28: use another ``--runs_dir`` per budget).
 """
 from __future__ import annotations
 
@@ -20,12 +22,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from featnet_jax.config import inference_config  # noqa: E402
 from featnet_jax.loop_closure.closure import ClosureSettings, close_loops, list_scans  # noqa: E402
+from featnet_jax.loop_closure.tasks import ModelSpec  # noqa: E402
+from featnet_jax.pretrained import load_default  # noqa: E402
 from featnet_jax.sim import drives  # noqa: E402
 from featnet_jax.trajectories import read_trajectory  # noqa: E402
 
 
-def run_one(name: str, seed: int, data_dir: Path, runs_dir: Path) -> dict:
+def run_one(name: str, seed: int, data_dir: Path, runs_dir: Path,
+            spec: ModelSpec = ModelSpec()) -> dict:
     """One drive: written, closed, summarised (a table row)."""
     out = data_dir / f"{name}_{seed}"
     drive = drives.make_drive(name, seed)
@@ -36,7 +42,7 @@ def run_one(name: str, seed: int, data_dir: Path, runs_dir: Path) -> dict:
     gt = read_trajectory(out / drives.POSES_FILE)
     t0 = time.perf_counter()
     s = close_loops(list_scans(out / drives.SCAN_DIR), odo, runs_dir / f"{name}_{seed}",
-                    settings=ClosureSettings(), gt=gt)
+                    spec=spec, settings=ClosureSettings(), gt=gt)
     e, ape = s["loop_edges"], s["ape_rpe"]
     return {"drive": name, "seed": seed, "scans": s["scans"],
             "route_m": round(drive.route_length, 1), "candidates": s["candidates"],
@@ -62,11 +68,15 @@ def main() -> None:
     ap.add_argument("--data_dir", default="data/drives")
     ap.add_argument("--runs_dir", default="runs/loop_drives")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    ap.add_argument("--nms_radius", type=float, default=None,
+                    help="r_nms of the default weights, metres (default: their config's)")
     a = ap.parse_args()
+    spec = (ModelSpec() if a.nms_radius is None else
+            ModelSpec(config=inference_config(load_default()[1], nms_radius=a.nms_radius)))
     rows = []
     for name in a.drives.split(","):
         for seed in map(int, a.seeds.split(",")):
-            rows.append(run_one(name, seed, Path(a.data_dir), Path(a.runs_dir)))
+            rows.append(run_one(name, seed, Path(a.data_dir), Path(a.runs_dir), spec))
             print(json.dumps(rows[-1]), flush=True)
     print("| " + " | ".join(COLUMNS) + " |")
     print("|" + "---|" * len(COLUMNS))
