@@ -141,8 +141,7 @@ def define_model_flags() -> None:
                         f"NAME.msgpack), instead of --checkpoint; shipped: {shipped}. Default: "
                         f"'{pretrained.DEFAULT_NAME}'.")
     flags.DEFINE_float("nms_radius", None, "Non-maximum suppression radius r_nms, metres "
-                       "(default from the weights' config: 0.3 for the shipped default, 0.5 for "
-                       "mixture and weak).")
+                       "(default from the weights' config: 0.5).")
     flags.DEFINE_float("beta", None, "Drop keypoints with attention < beta * max attention "
                        "(default from the weights' config: 0.01).")
     flags.DEFINE_integer("max_keypoints", None, "Keypoints kept per cloud, M (default 1024).")

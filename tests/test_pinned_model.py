@@ -1,21 +1,18 @@
 """The shipped model, pinned: the real Oxford example pair through the evaluation protocol.
 
 Three seeded trials (``EvalSettings(trials=3, seed=0)``: each cloud randomly rotated about z and
-downsampled to 16,384 points, M = 1,024 keypoints at the weights' r_nms, RANSAC 1.0 m / 99 % /
-cap 10,000, matching in the original's direction ``1to2``) with the weights in ``featnet_jax/weights``.
+downsampled to 16,384 points, M = 1,024 keypoints, RANSAC 1.0 m / 99 % / cap 10,000, matching in
+the original's direction ``1to2``) with the weights in ``featnet_jax/weights``.
 
-Measured when this test was last re-measured (the shipped ``default`` weights with their r_nms
-0.3 m of issue 28, 2-core CPU, jax 0.10.2): precision at 1 m 17.53 % (413 of 2,356 overlapping
-keypoints of cloud 1; per trial 19.4 %, 15.7 %, 17.4 %), success 3 of 3 (RTE 0.07-0.20 m, RRE
-0.5-0.6 deg), 2,246 RANSAC iterations on average. (With r_nms 0.5 m, before: 16.92 %, 3,200.)
-The test fails when
+Measured when this test was written (the shipped ``default`` weights, 2-core Xeon CPU, jax 0.10.2):
+precision at 1 m 16.92 % (370 of 2,187 overlapping keypoints of cloud 1; per trial 16.3 %,
+16.0 %, 18.5 %), success 3 of 3 (RTE 0.05-0.09 m, RRE 0.5-0.8 deg), 3,200 RANSAC iterations on
+average. The test fails when
 
-* precision at 1 m < 17.53 % - 3.0 points (``PRECISION_MARGIN``): a single trial of the pair
-  varies between 14.7 % and 19.8 % over the 30 trials of seed 0, and three pooled vary less, so
-  3 points absorb numerical differences between CPUs and library versions, while random
-  weights give a few per cent;
-* success < 3 of 3 (margin 0 trials): every one of the 30 trials succeeds, with an RTE of at
-  most 0.26 m against the 2 m bound.
+* precision at 1 m < 16.92 % - 3.0 points (``PRECISION_MARGIN``): a single trial of the pair
+  varies between 15.4 % and 18.5 % over seeds 0-9, so 3 points absorb numerical differences
+  between CPUs and library versions, while random weights give a few per cent;
+* success < 3 of 3 (margin 0 trials): every trial succeeds with an RTE ~20x inside the 2 m bound.
 
 Re-measure (and update the figures here) when the shipped weights change on purpose:
 ``python -m experiments.evaluate --dataset=example --data_dir=../shared/data/3dfeatnet_example
@@ -33,7 +30,7 @@ from featnet_jax.evaluation.protocol import EvalSettings, evaluate_registration
 
 TRIALS = 3
 #: Pooled precision at 1 m of the three trials, measured (see the module docstring).
-MEASURED_PRECISION_1M = 0.1753
+MEASURED_PRECISION_1M = 0.1692
 #: Allowed drop of the precision at 1 m, absolute (3 percentage points).
 PRECISION_MARGIN = 0.03
 #: Successful trials required (all of them: margin 0).

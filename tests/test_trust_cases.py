@@ -15,10 +15,10 @@ the per-sensor simulator (featnet_jax.sim.sensor_tests.scan_pair) and registered
   sensor saw through; the hall pair still trusted.
 
 The cases were drawn from the calibration set's records at the keypoint budget the rule was
-calibrated with, r_nms 0.5 m (:data:`CASE_NMS_RADIUS`); the shipped default's budget is 0.3 m
-since issue 28, under which some of these pairs register correctly (the garage pair 8 of the
-HDL-32E) or are refused for another reason. The rule, not the budget, is what is pinned, so the
-cases are registered at the budget they were drawn at.
+calibrated with, r_nms 0.5 m (:data:`CASE_NMS_RADIUS`, the default's), and are registered at
+it whatever the default becomes: at r_nms 0.3 m (issue 28's candidate budget) some of these
+pairs register correctly (the garage pair 8 of the HDL-32E) or are refused for another reason.
+Three garage cases at 0.3 m are pinned beside them.
 """
 from __future__ import annotations
 
@@ -36,8 +36,10 @@ from featnet_jax.sim.sensor_tests import SENSOR_TEST_MATRIX, scan_pair
 
 #: World seed of the calibration set these cases come from.
 SEED = 2
-#: r_nms (metres) of the records the cases were drawn from (the default budget before issue 28).
+#: r_nms (metres) of the records the cases were drawn from (the default budget).
 CASE_NMS_RADIUS = 0.5
+#: The candidate budget of issue 28 (BUILD_NOTES section 9), metres.
+CANDIDATE_NMS_RADIUS = 0.3
 
 
 def _cell(name: str):
@@ -132,8 +134,9 @@ def test_correct_hall_pair_is_trusted_with_its_viewpoints(model):
 
 
 @pytest.fixture(scope="module")
-def default_model():
-    return load_default()
+def candidate_model():
+    variables, config = load_default()
+    return variables, inference_config(config, nms_radius=CANDIDATE_NMS_RADIUS)
 
 
 @pytest.mark.parametrize("cell,pair,correct,why", [
@@ -141,13 +144,11 @@ def default_model():
     ("vlp16/parking_garage", 5, False, "the other sensor saw through"),     # a bay off
     ("hdl64e/parking_garage", 5, False, "a second, distinct RANSAC answer"),
 ])
-def test_cases_at_the_default_budget(default_model, cell, pair, correct, why):
-    """Garage pairs of the same set at the shipped default's own budget (r_nms 0.3 m): a correct
-    answer trusted, and two wrong ones that the count-only rule would trust (inlier excess 39
-    and 99) refused, one by the free space of the scans' own frames, one by a second RANSAC
-    answer as strong as the best."""
-    assert default_model[1].nms_radius == pytest.approx(0.3)
-    r = _register(default_model, _cloud(cell, 2 * pair + 1), _cloud(cell, 2 * pair))
+def test_cases_at_the_candidate_budget(candidate_model, cell, pair, correct, why):
+    """Garage pairs of the same set at r_nms 0.3 m: a correct answer trusted, and two wrong ones
+    that the count-only rule would trust (inlier excess 39 and 99) refused, one by the free
+    space of the scans' own frames, one by a second RANSAC answer as strong as the best."""
+    r = _register(candidate_model, _cloud(cell, 2 * pair + 1), _cloud(cell, 2 * pair))
     T = _truth(cell, pair)
     assert is_success(rte(r.transform, T), rre_deg(r.transform, T)) == correct
     assert r.trust.statistic("inlier_excess") >= TRUST_RULE["inlier_excess"]
