@@ -333,7 +333,8 @@ def analyse(args) -> None:
     rule fitted on the calibration set for RANSAC's answer (bounds on a few statistics chosen by
     cross-validation; the guard and a logistic score of all statistics), their cross-validated
     figures, and the validation set's figures of the old rule and both, for ``register``'s and
-    ``register --icp``'s answers. The last line is both rules as JSON."""
+    ``register --icp``'s answers (per scene kind, sensor and cell for the shipped rule and for
+    the fitted form that would replace it). The last line is both rules as JSON."""
     cal, val = load(args.calibration, args.cache_dir), load(args.validation, args.cache_dir)
     lines = []
     if getattr(args, "viewpoints_only", False):
@@ -382,7 +383,9 @@ def analyse(args) -> None:
         answer = "register's answer (RANSAC)" if mode == "ransac" else "register --icp's answer"
         lines.append(f"\n===== validation set, {answer} =====")
         lines += table("pooled", {k: figures(f(sv), lv, rv)["all"] for k, f in rules.items()})
-        for name in (shipped_name,):
+        # the shipped rule and the form fitted here that would replace it (bounds without
+        # viewpoints, the guard + score with them: acceptance.TRUST_RULE / _VIEWPOINTS)
+        for name in (shipped_name, "guard + score" if viewpoints else "bounds"):
             ok = rules[name](sv)
             for title, key in (("per scene kind", lambda r: r["scene"]),
                                ("per sensor", lambda r: r["sensor"]),
