@@ -106,8 +106,11 @@ def _read_pairs_csv(path: str) -> list[dict[str, str]]:
 def compare_runs(mine_csv: str, other_csv: str, seed: int = 0) -> dict | None:
     """``ours`` of two runs' ``pairs.csv`` set side by side (sensor_table.paired_rows: this
     run A, the other B)."""
-    return sensor_table.paired_rows(_read_pairs_csv(mine_csv), _read_pairs_csv(other_csv),
-                                    seed=seed)
+    mine, other = _read_pairs_csv(mine_csv), _read_pairs_csv(other_csv)
+    try:
+        return sensor_table.paired_rows(mine, other, seed=seed)
+    except ValueError as e:   # a value of a row that does not parse
+        raise UserError(f"--compare: {mine_csv} against {other_csv}: {e}") from None
 
 
 def compare_line(paired: dict | None, other: str) -> str:
