@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from featnet_jax.evaluation import sensor_table as st
 from featnet_jax.geometry import make_transform, matrix_to_quat, rotation_z
 
 from _cli import CACHE, EXAMPLE, REPO, run_cli
@@ -90,8 +91,15 @@ def test_evaluate_registration_outputs(checkpoint, layout, tmp_path):
     assert (out / "precision.png").read_bytes()[:4] == b"\x89PNG"
 
     out2 = tmp_path / "out2"
-    r = run_cli("evaluate", f"--output_dir={out2}", "--methods=iss_fpfh,rs_ours", *common)
+    r = run_cli("evaluate", f"--output_dir={out2}", "--methods=iss_fpfh,rs_ours",
+                f"--compare={out}", *common)
     assert r.returncode == 0, r.stderr
+    # --compare: the second run has no `ours` to set against the first's, and says so
+    assert "no trial of `ours` in both runs" in r.stdout
+    assert json.loads((out2 / "compare.json").read_text()) == {"other": str(out), "paired": None}
+    same = st.paired_rows(rows, rows)                 # the first run's file against itself
+    assert same["pairs"] == 2 and same["mcnemar"]["a_only"] == same["mcnemar"]["b_only"] == 0
+    assert same["precision"]["difference"] == 0.0
     drop = ("time_per_cloud_s", "ransac_s")
     key = lambda x: (x["method"], x["pair"])  # noqa: E731
     again = sorted((dict((k, v) for k, v in x.items() if k not in drop)
