@@ -9,8 +9,9 @@ loop_closure``'s defaults; cached features and edges are reused, so a rerun afte
 on), and one row per run is printed as a Markdown table: scans, candidates, trusted edges, wrong
 trusted edges, true revisits closed, odometry and optimised APE (evo, SE(3)-aligned) and their
 ratio, and the cost per scan and per candidate. ``--json`` also writes the rows.
-``--nms_radius`` runs the default weights at another r_nms (metres; the figures of README were
-measured at 0.5 m, the default before issue 28: use another ``--runs_dir`` per budget).
+``--nms_radius`` runs the default weights at another r_nms (metres; README's figures are at
+their config's 0.5 m): give each budget its own ``--runs_dir``, since cached features are
+reused.
 """
 from __future__ import annotations
 

@@ -116,7 +116,8 @@ def compare_runs(mine_csv: str, other_csv: str, seed: int = 0) -> dict | None:
 def compare_line(paired: dict | None, other: str) -> str:
     """One line of :func:`compare_runs`' figures for the terminal."""
     if paired is None:
-        return f"against {other}: no trial of `ours` in both runs"
+        return (f"against {other}: no trial of `ours` in both runs (or a pairs.csv without "
+                "the columns " + ", ".join(sensor_table.PAIR_KEYS) + ")")
     m, pr = paired["mcnemar"], paired["precision"]
     prec = ("n/a" if None in (pr["difference"], pr["lo"], pr["hi"], pr["p"]) else
             f"{100 * pr['difference']:+.2f} pp [{100 * pr['lo']:+.2f}, {100 * pr['hi']:+.2f}], "

@@ -57,10 +57,15 @@ def _truth(cell: str, pair: int) -> np.ndarray:
     return scan_pair(_cell(cell), SEED, pair)[2]
 
 
+def _default_at(nms_radius: float):
+    """The shipped default weights with their config at ``nms_radius`` (metres)."""
+    variables, config = load_default()
+    return variables, inference_config(config, nms_radius=nms_radius)
+
+
 @pytest.fixture(scope="module")
 def model():
-    variables, config = load_default()
-    return variables, inference_config(config, nms_radius=CASE_NMS_RADIUS)
+    return _default_at(CASE_NMS_RADIUS)
 
 
 def _register(model, src, tgt):
@@ -135,8 +140,7 @@ def test_correct_hall_pair_is_trusted_with_its_viewpoints(model):
 
 @pytest.fixture(scope="module")
 def candidate_model():
-    variables, config = load_default()
-    return variables, inference_config(config, nms_radius=CANDIDATE_NMS_RADIUS)
+    return _default_at(CANDIDATE_NMS_RADIUS)
 
 
 @pytest.mark.parametrize("cell,pair,correct,why", [
