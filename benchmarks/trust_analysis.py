@@ -14,6 +14,7 @@ import glob
 import itertools
 import json
 import os
+import sys
 from collections import defaultdict
 
 import numpy as np
@@ -328,6 +329,16 @@ def table(title, fig) -> list[str]:
     return rows
 
 
+def records_radius(records: list[dict]) -> float:
+    """The r_nms (metres) the records were collected at (collect writes it per pair; older
+    records without it: acceptance.RULE_NMS_RADIUS). Records of several budgets: SystemExit."""
+    radii = {float(r.get("nms_radius", acc.RULE_NMS_RADIUS)) for r in records}
+    if len(radii) > 1:
+        sys.exit(f"error: the validation records mix keypoint budgets (r_nms {sorted(radii)}): "
+                 "each budget has its own trust rule; analyse one budget at a time")
+    return radii.pop() if radii else acc.RULE_NMS_RADIUS
+
+
 def analyse(args) -> None:
     """Print (and with ``--markdown`` write) the separation of each statistic, two kinds of
     rule fitted on the calibration set for RANSAC's answer (bounds on a few statistics chosen by
@@ -363,9 +374,10 @@ def analyse(args) -> None:
     lines.append(f"guard {json.dumps(GUARD)} + score fitted on the calibration set: "
                  f"{json.dumps(score.to_dict())}")
     lines += cross_validate(problem, rc, guard, list(th), candidates)
-    shipped_rule = acc.TRUST_RULE_VIEWPOINTS if viewpoints else acc.TRUST_RULE
-    shipped_name = ("shipped (acceptance.TRUST_RULE_VIEWPOINTS)" if viewpoints
-                    else "shipped (acceptance.TRUST_RULE)")
+    budget = acc.calibrated_radius(records_radius(val))
+    shipped_rule = acc.TRUST_RULES[budget][1 if viewpoints else 0]
+    shipped_name = (f"shipped at r_nms {budget:g} m (acceptance.TRUST_RULES[{budget:g}]"
+                    f"{'[1], with viewpoints' if viewpoints else '[0]'})")
     if isinstance(shipped_rule, acc.ScoredRule):
         def shipped_ok(st, r=shipped_rule):
             return score_accepted(st, signed(r.guard), r.score)

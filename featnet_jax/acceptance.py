@@ -35,7 +35,10 @@ clouds' viewpoints (raw scans: :mod:`featnet_jax.free_space`), :data:`TRUST_RULE
 guard and a calibrated score of ten statistics, free space among them (held-out cells: 0.5 % of
 wrong answers and 70.9 % of correct ones trusted); without, :data:`TRUST_RULE`, bounds on four
 statistics (1.3 % and 63.9 %). Both fitted by ``benchmarks/trust_calibration.py``
-(docs/trust_calibration.md).
+(docs/trust_calibration.md) at r_nms = 0.5 m; the counts they read move with the keypoint
+budget, so :data:`TRUST_RULES` holds a pair of rules per calibrated budget (also r_nms = 0.3 m:
+:data:`TRUST_RULE_R03`, :data:`TRUST_RULE_VIEWPOINTS_R03`) and :func:`rule_for` takes the
+budget of the registration it judges.
 """
 from __future__ import annotations
 
@@ -322,10 +325,54 @@ TRUST_RULE_VIEWPOINTS: dict[str, float] | ScoredRule = ScoredRule(
                bias=-1.479, threshold=1.234))
 
 
-def rule_for(evidence: TrustEvidence) -> dict[str, float] | ScoredRule:
-    """The shipped rule that judges ``evidence``: :data:`TRUST_RULE_VIEWPOINTS` when its
-    free-space statistic is known, else :data:`TRUST_RULE`."""
-    return TRUST_RULE_VIEWPOINTS if math.isfinite(evidence.free_space) else TRUST_RULE
+#: The keypoint budget (r_nms, metres) at which :data:`TRUST_RULE` and
+#: :data:`TRUST_RULE_VIEWPOINTS` were fitted (the push-broom weights' 0.5 m).
+RULE_NMS_RADIUS = 0.5
+
+#: The trust rule without viewpoints for r_nms = 0.3 m: bounds fitted by
+#: ``benchmarks/trust_calibration.py analyse`` on the seed-2, -3 and -4 cells collected at
+#: ``--nms_radius 0.3`` (4,140 pairs), read once on the seed-5 cells (BUILD_NOTES.md section 9).
+#: The guard, the chance consensus, and the inlier counts the bounds read move with the number
+#: and spacing of the keypoints, hence one rule per budget.
+TRUST_RULE_R03: dict[str, float] = {"inlier_excess": 16, "mode_ratio": 0.450373,
+                                    "spread_share": 0.545477, "icp_shift_m": 0.586317}
+
+#: The trust rule with both viewpoints for r_nms = 0.3 m (fitted as :data:`TRUST_RULE_R03`,
+#: ``--viewpoints_only``; six significant digits, so that it decides every calibration pair as
+#: the fit did).
+TRUST_RULE_VIEWPOINTS_R03: ScoredRule = ScoredRule(
+    {"inlier_excess": 16},
+    TrustScore(names=("inlier_excess", "mode_lead", "mode_ratio", "inlier_spread",
+                      "spread_share", "fitness_gain", "icp_shift_m", "icp_shift_deg",
+                      "free_space", "free_space_lead"),
+               mean=(44.0874, 25.9078, -0.589859, 4.79384, 0.539338, -0.0455142, -1.37981,
+                     -4.38977, -0.0541087, 0.0623306),
+               scale=(31.9502, 29.2484, 0.27114, 3.6574, 0.335398, 0.0935632, 4.77161, 9.35947,
+                      0.0577345, 0.104556),
+               weights=(0.306668, -0.0528321, 0.4916, 1.10274, 1.00635, -0.0816304, 8.26606,
+                        0.737948, 1.65099, 0.881425),
+               bias=-2.91986, threshold=2.22439))
+
+#: The calibrated rules per keypoint budget: r_nms (metres) -> (the rule without viewpoints,
+#: the rule with both). A budget between two calibrated ones is judged by the nearest.
+TRUST_RULES: dict[float, tuple[dict[str, float], dict[str, float] | ScoredRule]] = {
+    RULE_NMS_RADIUS: (TRUST_RULE, TRUST_RULE_VIEWPOINTS),
+    0.3: (TRUST_RULE_R03, TRUST_RULE_VIEWPOINTS_R03),
+}
+
+
+def calibrated_radius(nms_radius: float) -> float:
+    """The r_nms of :data:`TRUST_RULES` nearest ``nms_radius`` (metres; ties: the larger)."""
+    return min(TRUST_RULES, key=lambda r: (abs(r - nms_radius), -r))
+
+
+def rule_for(evidence: TrustEvidence, nms_radius: float = RULE_NMS_RADIUS
+             ) -> dict[str, float] | ScoredRule:
+    """The shipped rule that judges ``evidence`` of a registration whose keypoints were
+    suppressed at ``nms_radius`` (metres): of the budget :func:`calibrated_radius` picks, the
+    rule with viewpoints when the free-space statistic is known, else the one without."""
+    without, with_viewpoints = TRUST_RULES[calibrated_radius(nms_radius)]
+    return with_viewpoints if math.isfinite(evidence.free_space) else without
 
 
 def _bound_failure(evidence: TrustEvidence, bounds: dict[str, float]) -> str | None:
@@ -338,12 +385,13 @@ def _bound_failure(evidence: TrustEvidence, bounds: dict[str, float]) -> str | N
     return None
 
 
-def trust_failure(evidence: TrustEvidence, rule: dict[str, float] | ScoredRule | None = None
-                  ) -> str | None:
-    """Why ``evidence`` is not trusted under ``rule`` (default :func:`rule_for`: the shipped
-    rule for what is known), as one line for the user naming the first bound that fails or,
-    for a score, the statistic that weighs most against the answer; None when trusted."""
-    rule = rule_for(evidence) if rule is None else rule
+def trust_failure(evidence: TrustEvidence, rule: dict[str, float] | ScoredRule | None = None,
+                  nms_radius: float = RULE_NMS_RADIUS) -> str | None:
+    """Why ``evidence`` is not trusted under ``rule`` (default :func:`rule_for` at
+    ``nms_radius``, metres: the shipped rule for the budget and what is known), as one line for
+    the user naming the first bound that fails or, for a score, the statistic that weighs most
+    against the answer; None when trusted."""
+    rule = rule_for(evidence, nms_radius) if rule is None else rule
     if isinstance(rule, dict):
         return _bound_failure(evidence, rule)
     failed = _bound_failure(evidence, rule.guard)

@@ -37,7 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from featnet_jax.acceptance import (TRUST_STATISTICS, Evidence, TrustEvidence, icp_answer,
-                                    rejection_reason, rule_for, trust_evidence, trust_failure)
+                                    calibrated_radius, rejection_reason, rule_for, trust_evidence,
+                                    trust_failure)
 from featnet_jax.compilation_cache import Compilation, watch_compilation
 from featnet_jax.config import MIN_KEYPOINTS, FeatNetConfig, RansacConfig
 from featnet_jax.features import Features, to_numpy
@@ -231,13 +232,14 @@ class PairRegistration:
                           "kept": o.kept, "reason": o.reason}
         if self.trust is not None:
             v = self.verification
-            rule = rule_for(self.trust)
+            rule = rule_for(self.trust, self.config.nms_radius)
             stats = {n: self.trust.statistic(n) for n in TRUST_STATISTICS}
             out["trust"] = {"answer": self.trust.answer,
                             "statistics": {n: (x if math.isfinite(x) else None)
                                            for n, x in stats.items()},
                             "rule": (dict(rule) if isinstance(rule, dict) else
                                      {"guard": dict(rule.guard), "score": rule.score.to_dict()}),
+                            "rule_nms_radius": calibrated_radius(self.config.nms_radius),
                             "viewpoints": [None if c.viewpoint is None
                                            else c.to_caller(c.viewpoint[None])[0].tolist()
                                            for c in (self.src, self.tgt)],
@@ -486,7 +488,7 @@ def register_described(src: Described, tgt: Described, config: FeatNetConfig,
             t4 = time.perf_counter()
             T_local = icp_refine(p_src.points, p_tgt.points, T_local, icp_distance).transform
             timing["icp"] = time.perf_counter() - t4
-        failure = trust_failure(trust)
+        failure = trust_failure(trust, nms_radius=config.nms_radius)
     if failure is not None and guess is not None:
         failure = f"{failure} ({guess.note()})"
     matches = matched_keypoints(f_match, f_tgt, res, T_local, ransac_config.threshold)

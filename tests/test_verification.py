@@ -168,6 +168,26 @@ def test_rule_for_uses_the_free_space_rule_only_when_known():
     assert any(n in acc.FREE_SPACE_STATISTICS for n in rule.score.names)
 
 
+def test_each_keypoint_budget_has_its_own_rules():
+    assert acc.calibrated_radius(0.5) == acc.RULE_NMS_RADIUS == 0.5
+    assert acc.calibrated_radius(0.3) == 0.3 and acc.calibrated_radius(0.25) == 0.3
+    assert acc.calibrated_radius(0.4) == 0.5      # halfway: the larger budget's
+    assert acc.calibrated_radius(0.9) == 0.5
+    e, e_vp = _evidence(), _evidence(free_space=0.01)
+    assert acc.rule_for(e, 0.3) is acc.TRUST_RULE_R03
+    assert acc.rule_for(e_vp, 0.3) is acc.TRUST_RULE_VIEWPOINTS_R03
+    assert acc.rule_for(e_vp, 0.5) is acc.TRUST_RULE_VIEWPOINTS
+    for without, with_viewpoints in acc.TRUST_RULES.values():
+        assert without["inlier_excess"] == with_viewpoints.guard["inlier_excess"] == 16
+        assert all(n in acc.TRUST_STATISTICS for n in without)
+    # an answer one bound of the 0.3 m rule refuses (its inliers spread over less of the
+    # keypoints' extent than it needs) and the 0.5 m rule trusts: the budget decides
+    between = _evidence(inlier_spread=0.52 * 8.0)
+    assert acc.trust_failure(between, nms_radius=0.5) is None
+    msg = acc.trust_failure(between, nms_radius=0.3)
+    assert msg is not None and "spread_share" in msg
+
+
 def test_trust_score_matches_a_plain_reference():
     score = acc.TRUST_RULE_VIEWPOINTS.score
     e = _evidence(free_space=0.03, free_space_second=0.2)

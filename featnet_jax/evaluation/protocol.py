@@ -29,7 +29,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from featnet_jax.acceptance import trust_evidence, trust_failure
+from featnet_jax.acceptance import RULE_NMS_RADIUS, trust_evidence, trust_failure
 from featnet_jax.config import MIN_KEYPOINTS, FeatNetConfig, RansacConfig
 from featnet_jax.errors import DatasetError
 from featnet_jax.evaluation import metrics
@@ -45,6 +45,9 @@ from featnet_jax.verification import verify
 
 #: Order used to derive per-method seeds (stable when methods are added or a subset is chosen).
 METHOD_ORDER = list(METHODS)
+#: The methods whose keypoints the detector's NMS picks: their ``trusted`` uses the trust rule
+#: of the run's keypoint budget (the others': the rule of acceptance.RULE_NMS_RADIUS).
+DETECTOR_METHODS = ("ours",)
 
 #: Matching directions of the registration protocol: ``"1to2"`` (the original's: each keypoint
 #: of cloud 1 to its nearest descriptor in cloud 2) and ``"2to1"`` (cloud 2's keypoints into
@@ -159,7 +162,9 @@ def evaluate_pair(points1: np.ndarray, points2: np.ndarray, T_2to1: np.ndarray,
                                      baseline_config))
         t1 = time.perf_counter()
         rec = register_and_score(f1, f2, points2, T_2to1, k_ransac, ransac_config, thresholds,
-                                 match_direction, points1=points1)
+                                 match_direction, points1=points1,
+                                 nms_radius=(config.nms_radius if method in DETECTOR_METHODS
+                                             and config is not None else RULE_NMS_RADIUS))
         records.append({"method": method, **rec, "time_per_cloud_s": (t1 - t0) / 2})
     return records
 
@@ -177,12 +182,14 @@ def register_and_score(f1: Features, f2: Features, points2: np.ndarray, T_2to1: 
                        key: jax.Array, ransac_config: RansacConfig,
                        thresholds: np.ndarray = metrics.DEFAULT_THRESHOLDS,
                        match_direction: str = MATCH_DIRECTIONS[0],
-                       points1: np.ndarray | None = None) -> dict[str, Any]:
+                       points1: np.ndarray | None = None,
+                       nms_radius: float = RULE_NMS_RADIUS) -> dict[str, Any]:
     """Steps 3-4 of the protocol for one pair's features (see :func:`evaluate_pair`): matching
     and RANSAC in ``match_direction`` with ``key``, RTE / RRE against ``T_2to1``, success and
     the Fig. 4 precision counts (``points2 (N2, 3)``: all of cloud 2, for the overlap test).
     With ``points1 (N1, 3)`` also ``trusted``: whether ``register``'s trust rule accepts the
-    result (:func:`trusted`), judged as ``register`` judges it.
+    result (:func:`trusted`), judged as ``register`` judges it (the rule of the keypoint
+    budget ``nms_radius``, metres).
 
     Returns the record fields of :func:`evaluate_pair` but ``method`` and ``time_per_cloud_s``.
     """
@@ -199,7 +206,7 @@ def register_and_score(f1: Features, f2: Features, points2: np.ndarray, T_2to1: 
         raise ValueError(f"match_direction {match_direction!r}: choose one of "
                          f"{', '.join(MATCH_DIRECTIONS)}")
     t2 = time.perf_counter()
-    trust = None if points1 is None else trusted(*pair, res, key, ransac_config)
+    trust = None if points1 is None else trusted(*pair, res, key, ransac_config, nms_radius)
     e_t, e_r = rte(T_est, T_2to1), rre_deg(T_est, T_2to1)
     kp1, d1 = valid_rows(f1)
     kp2, d2 = valid_rows(f2)
@@ -222,7 +229,8 @@ def register_and_score(f1: Features, f2: Features, points2: np.ndarray, T_2to1: 
 
 
 def trusted(f_src: Features, f_tgt: Features, points_src: np.ndarray, points_tgt: np.ndarray,
-            result, key: jax.Array, ransac_config: RansacConfig) -> bool:
+            result, key: jax.Array, ransac_config: RansacConfig,
+            nms_radius: float = RULE_NMS_RADIUS) -> bool:
     """Whether ``register``'s rule trusts ``result`` (:func:`register_features` of ``f_src``
     into ``f_tgt``, local clouds ``points_src (N1, 3)``, ``points_tgt (N2, 3)``): enough
     keypoints and a model (:data:`featnet_jax.config.MIN_KEYPOINTS`), then
@@ -241,7 +249,7 @@ def trusted(f_src: Features, f_tgt: Features, points_src: np.ndarray, points_tgt
                np.asarray(points_src, np.float32), np.asarray(points_tgt, np.float32), key,
                ransac_config, viewpoints=viewpoints)
     return trust_failure(trust_evidence(int(result.num_inliers), int(result.num_matches), null,
-                                        v)) is None
+                                        v), nms_radius=nms_radius) is None
 
 
 # ------------------------------------------------------------------------------ the loop
