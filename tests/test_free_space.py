@@ -195,3 +195,12 @@ def test_calibration_reads_viewpoints_and_names_a_bad_line(tmp_path, monkeypatch
     good.write_text("0 1.0 2.0 0.5\n1 nan-ish 0\n")
     with pytest.raises(SystemExit, match=r"viewpoints.txt:2: expected 'idx x y z'"):
         read_viewpoints(str(good))
+
+
+def test_analysis_judges_records_by_their_budgets_rule(monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from trust_analysis import records_radius
+    assert records_radius([{"nms_radius": 0.3}, {"nms_radius": 0.3}]) == 0.3
+    assert records_radius([{}]) == 0.5                 # records from before the field: 0.5 m
+    with pytest.raises(SystemExit, match=r"mix keypoint budgets \(r_nms \[0.3, 0.5\]\)"):
+        records_radius([{"nms_radius": 0.3}, {"nms_radius": 0.5}])
