@@ -18,7 +18,8 @@ The cases were drawn from the calibration set's records at the keypoint budget t
 calibrated with, r_nms 0.5 m (:data:`CASE_NMS_RADIUS`, the default's), and are registered at
 it whatever the default becomes: at r_nms 0.3 m (issue 28's candidate budget) some of these
 pairs register correctly (the garage pair 8 of the HDL-32E) or are refused for another reason.
-Three garage cases at 0.3 m are pinned beside them.
+Three garage cases at 0.3 m are pinned beside them, judged (as ``register`` judges a
+registration at that budget) by the rules refitted at 0.3 m, ``acceptance.TRUST_RULES[0.3]``.
 """
 from __future__ import annotations
 
