@@ -16,7 +16,8 @@ from _street import street_pair
 
 from featnet_jax import pipeline
 from featnet_jax.acceptance import (ACCEPT_STATISTIC, ACCEPT_THRESHOLD, STATISTICS,
-                                    TRUST_STATISTICS, Evidence, rejection_reason)
+                                    TRUST_STATISTICS, Evidence, calibrated_radius,
+                                    rejection_reason)
 from featnet_jax.config import RansacConfig
 from featnet_jax.datasets import DATASETS, ExampleDataset, get_dataset
 from featnet_jax.errors import DatasetError
@@ -81,6 +82,7 @@ def test_register_recovers_a_shift_with_icp(model, pair):
     assert (d["trust"]["checks"]["free_space_icp"] is not None) == both_viewpoints
     assert d["trust"]["answer"] == ("icp" if r.icp.kept else "ransac")
     assert set(d["trust"]["statistics"]) == set(TRUST_STATISTICS)
+    assert d["trust"]["rule_nms_radius"] == calibrated_radius(d["config"]["nms_radius"])
     assert d["ransac"]["transform"] == r.transform_ransac.tolist()
     assert set(d["ransac"]) == {"transform", "fitness", "inlier_rmse"}
     assert set(d["icp"]) == {"transform", "fitness", "inlier_rmse", "kept", "reason"}
