@@ -42,6 +42,7 @@ import argparse
 import itertools
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -178,7 +179,11 @@ def collect(args) -> None:
                               detector_nsample=args.detector_nsample,
                               detector_stride=args.detector_stride)
     rcfg = RansacConfig()
-    tag = f"{args.cache_tag or Path(args.data_dir).name}_{args.weights or 'default'}_s" \
+    # the weights' name in the cache's folder name: a checkpoint's own path, so that its
+    # features never mix with the shipped weights' of the same clouds
+    model_tag = args.weights or (re.sub(r"[^A-Za-z0-9]+", "-", str(args.checkpoint)).strip("-")
+                                 if args.checkpoint else "default")
+    tag = f"{args.cache_tag or Path(args.data_dir).name}_{model_tag}_s" \
           f"{config.detector_stride}n{config.detector_nsample}"
     if args.max_keypoints is not None or args.nms_radius is not None:   # the default keeps
         tag += f"_m{config.max_keypoints}r{config.nms_radius:g}"       # its earlier caches
