@@ -141,7 +141,8 @@ def define_model_flags() -> None:
                         f"NAME.msgpack), instead of --checkpoint; shipped: {shipped}. Default: "
                         f"'{pretrained.DEFAULT_NAME}'.")
     flags.DEFINE_float("nms_radius", None, "Non-maximum suppression radius r_nms, metres "
-                       "(default from the weights' config: 0.5).")
+                       "(default from the weights' config: 0.5). The answer is judged by the "
+                       "trust rule calibrated at the nearest of 0.3 and 0.5.")
     flags.DEFINE_float("beta", None, "Drop keypoints with attention < beta * max attention "
                        "(default from the weights' config: 0.01).")
     flags.DEFINE_integer("max_keypoints", None, "Keypoints kept per cloud, M (default 1024).")
