@@ -235,7 +235,8 @@ def trusted(f_src: Features, f_tgt: Features, points_src: np.ndarray, points_tgt
     into ``f_tgt``, local clouds ``points_src (N1, 3)``, ``points_tgt (N2, 3)``): enough
     keypoints and a model (:data:`featnet_jax.config.MIN_KEYPOINTS`), then
     :func:`featnet_jax.acceptance.trust_failure` of its evidence (chance consensus and
-    :func:`featnet_jax.verification.verify`), RANSAC's answer."""
+    :func:`featnet_jax.verification.verify`), RANSAC's answer, under the rule calibrated for
+    the keypoint budget ``nms_radius`` (metres)."""
     if (min(int(f_src.num_valid), int(f_tgt.num_valid)) < MIN_KEYPOINTS
             or not bool(result.success)):
         return False
