@@ -10,8 +10,8 @@ configs/mixture.py's recipe (the shipped weights' ``weak+pose`` loss, ``match`` 
 ``default.msgpack``), as a first-class run rather than a short fine-tune: anchors drawn with
 every cell of the mixture equally likely (``balance="group"``, ``train/groups.txt``; plain
 sampling follows the cells' cloud counts, 12-270 clouds a cell in the default preset), 2,500
-steps of cosine decay from 3e-4 to 5 % (about 70 min on a 2-vCPU CPU, what one session here
-allows), checkpoints every 50 steps (a killed run resumes from the last) and validation FPR@95
+steps of cosine decay from 3e-4 to 5 % (47 min on a 2-vCPU AMD EPYC, 2026-12-25, commit
+1c362ba), checkpoints every 50 steps (a killed run resumes from the last) and validation FPR@95
 on 500 of the mixture's cluster pairs every 500. Candidates are
 chosen on the validation per-sensor cells (``make_sensor_tests --seed=1``), never on the test
 cells.

@@ -12,6 +12,7 @@ from typing import Callable
 from absl import app, flags
 
 from featnet_jax import allocator, pretrained, xla_options
+from featnet_jax.acceptance import TRUST_RULES
 # the cache folder is the library's (featnet_jax/compilation_cache.py): the Python API shares it
 from featnet_jax.compilation_cache import default_cache_dir as default_compilation_cache
 from featnet_jax.compilation_cache import enable_compilation_cache
@@ -142,7 +143,8 @@ def define_model_flags() -> None:
                         f"'{pretrained.DEFAULT_NAME}'.")
     flags.DEFINE_float("nms_radius", None, "Non-maximum suppression radius r_nms, metres "
                        "(default from the weights' config: 0.5). The answer is judged by the "
-                       "trust rule calibrated at the nearest of 0.3 and 0.5.")
+                       "trust rule calibrated at the nearest of "
+                       + ", ".join(f"{r:g}" for r in sorted(TRUST_RULES)) + " m.")
     flags.DEFINE_float("beta", None, "Drop keypoints with attention < beta * max attention "
                        "(default from the weights' config: 0.01).")
     flags.DEFINE_integer("max_keypoints", None, "Keypoints kept per cloud, M (default 1024).")

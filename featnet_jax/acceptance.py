@@ -331,7 +331,9 @@ RULE_NMS_RADIUS = 0.5
 
 #: The trust rule without viewpoints for r_nms = 0.3 m: bounds fitted by
 #: ``benchmarks/trust_calibration.py analyse`` on the seed-2, -3 and -4 cells collected at
-#: ``--nms_radius 0.3`` (4,140 pairs), read once on the seed-5 cells (BUILD_NOTES.md section 9).
+#: ``--nms_radius 0.3`` (4,140 pairs), read once on the seed-5 cells (BUILD_NOTES.md section 9:
+#: 55.2 % of correct answers and 1.7 % of wrong ones trusted; with viewpoints, the rule below,
+#: 66.7 % and 0.5 %).
 #: The guard, the chance consensus, and the inlier counts the bounds read move with the number
 #: and spacing of the keypoints, hence one rule per budget.
 TRUST_RULE_R03: dict[str, float] = {"inlier_excess": 16, "mode_ratio": 0.450373,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from typing import Any
 
 from featnet_jax.errors import UserError
@@ -196,10 +197,12 @@ def inference_config(config: FeatNetConfig, nms_radius: float | None = None,
     kw = {k: v for k, v in dict(nms_radius=nms_radius, beta=beta, max_keypoints=max_keypoints,
                                  matmul_dtype=matmul_dtype, detector_nsample=detector_nsample,
                                  detector_stride=detector_stride).items() if v is not None}
-    if (kw.get("nms_radius", 1.0) <= 0 or kw.get("beta", 0.0) < 0
+    if (not kw.get("nms_radius", 1.0) > 0 or not kw.get("beta", 0.0) >= 0   # NaN fails too
+            or not math.isfinite(kw.get("nms_radius", 1.0))
+            or not math.isfinite(kw.get("beta", 0.0))
             or kw.get("max_keypoints", MIN_KEYPOINTS) < MIN_KEYPOINTS):
-        raise UserError(f"invalid inference settings {kw}: need nms_radius > 0, beta >= 0, "
-                        f"max_keypoints >= {MIN_KEYPOINTS}")
+        raise UserError(f"invalid inference settings {kw}: need finite nms_radius > 0, finite "
+                        f"beta >= 0, max_keypoints >= {MIN_KEYPOINTS}")
     try:
         return config.replace(**kw)
     except ValueError as e:   # FeatNetConfig's own checks (e.g. an unknown matmul_dtype)

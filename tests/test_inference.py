@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from featnet_jax.config import FeatNetConfig
-from featnet_jax.errors import PointCloudError
+from featnet_jax.config import MIN_KEYPOINTS, FeatNetConfig, inference_config
+from featnet_jax.errors import PointCloudError, UserError
 from featnet_jax.grouping import ball_query, group_points
 from featnet_jax.inference import (CLOUD_STEPS_PER_OCTAVE, _detect_and_describe, bucket_size,
                                    cloud_bucket_size, describe_candidates, detect,
@@ -287,3 +287,15 @@ def test_detector_work_flags_out_of_range_are_user_errors():
         with pytest.raises(UserError, match="detector_"):
             inference_config(CFG, **kw)
     assert inference_config(CFG, detector_stride=2).detector_stride == 2
+
+
+@pytest.mark.parametrize("kw", [dict(nms_radius=0.0), dict(nms_radius=-0.3),
+                                dict(nms_radius=float("nan")), dict(nms_radius=float("inf")),
+                                dict(beta=-0.1), dict(beta=float("nan")),
+                                dict(max_keypoints=MIN_KEYPOINTS - 1)])
+def test_inference_settings_out_of_range_are_user_errors(kw):
+    """--nms_radius / --beta / --max_keypoints out of range (NaN included) name the setting,
+    before anything reaches the detector or the trust rule's choice of budget."""
+    with pytest.raises(UserError, match=r"invalid inference settings .*" + next(iter(kw))):
+        inference_config(CFG, **kw)
+    assert inference_config(CFG, nms_radius=0.3, beta=0.0).nms_radius == 0.3
