@@ -363,6 +363,22 @@ TRUST_RULES: dict[float, tuple[dict[str, float], dict[str, float] | ScoredRule]]
 }
 
 
+def rule_record(rule: dict[str, float] | ScoredRule) -> dict:
+    """``rule`` as a JSON-ready dict (bounds as they are; a :class:`ScoredRule` as ``{"guard",
+    "score"}``): what `register`'s output and the loop-closure caches record."""
+    if isinstance(rule, dict):
+        return dict(rule)
+    return {"guard": dict(rule.guard), "score": rule.score.to_dict()}
+
+
+def rules_record() -> dict[str, dict]:
+    """Every rule of :data:`TRUST_RULES` as JSON-ready dicts, ``{"0.5": {"without": ...,
+    "with_viewpoints": ...}, ...}``: what a cached verdict depends on (a change of the rules
+    must not leave old verdicts in a cache)."""
+    return {f"{r:g}": {"without": rule_record(without), "with_viewpoints": rule_record(with_vp)}
+            for r, (without, with_vp) in sorted(TRUST_RULES.items())}
+
+
 def calibrated_radius(nms_radius: float) -> float:
     """The r_nms of :data:`TRUST_RULES` nearest ``nms_radius`` (metres; ties: the larger)."""
     return min(TRUST_RULES, key=lambda r: (abs(r - nms_radius), -r))

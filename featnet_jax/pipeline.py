@@ -37,8 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from featnet_jax.acceptance import (TRUST_STATISTICS, Evidence, TrustEvidence, icp_answer,
-                                    calibrated_radius, rejection_reason, rule_for, trust_evidence,
-                                    trust_failure)
+                                    calibrated_radius, rejection_reason, rule_for, rule_record,
+                                    trust_evidence, trust_failure)
 from featnet_jax.compilation_cache import Compilation, watch_compilation
 from featnet_jax.config import MIN_KEYPOINTS, FeatNetConfig, RansacConfig
 from featnet_jax.features import Features, to_numpy
@@ -237,8 +237,7 @@ class PairRegistration:
             out["trust"] = {"answer": self.trust.answer,
                             "statistics": {n: (x if math.isfinite(x) else None)
                                            for n, x in stats.items()},
-                            "rule": (dict(rule) if isinstance(rule, dict) else
-                                     {"guard": dict(rule.guard), "score": rule.score.to_dict()}),
+                            "rule": rule_record(rule),
                             "rule_nms_radius": calibrated_radius(self.config.nms_radius),
                             "viewpoints": [None if c.viewpoint is None
                                            else c.to_caller(c.viewpoint[None])[0].tolist()

@@ -12,6 +12,7 @@ import sys
 import numpy as np
 import pytest
 
+from featnet_jax import acceptance
 from featnet_jax.errors import UserError
 from featnet_jax.loop_closure import closure, scan_cache
 from featnet_jax.loop_closure.engine import dask_client
@@ -76,7 +77,7 @@ def test_local_run_closes_loops_and_writes_its_outputs(local_run, drive_dir):
 
 
 @pytest.mark.slow
-def test_rerun_resumes_from_the_cache(local_run, drive_dir):
+def test_rerun_resumes_from_the_cache(local_run, drive_dir, monkeypatch):
     out, first = local_run
     scans, odo, gt = _inputs(drive_dir)
     lines = (out / closure.EDGES_FILE).read_text().splitlines()
@@ -96,6 +97,13 @@ def test_rerun_resumes_from_the_cache(local_run, drive_dir):
     with pytest.raises(UserError, match="trajectory_sha256"):
         closure.close_loops(scans, gt._replace(stamps=odo.stamps), out, ModelSpec(), SETTINGS,
                             gt=gt)
+
+    # recalibrated trust rules: the cached verdicts are not reused either
+    looser = {**acceptance.TRUST_RULE, "inlier_excess": 8}
+    monkeypatch.setitem(acceptance.TRUST_RULES, acceptance.RULE_NMS_RADIUS,
+                        (looser, acceptance.TRUST_RULE_VIEWPOINTS))
+    with pytest.raises(UserError, match="loop edges registered with other settings.*trust_rules"):
+        closure.close_loops(scans, odo, out, ModelSpec(), SETTINGS, gt=gt)
 
 
 @pytest.mark.slow

@@ -33,6 +33,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from featnet_jax import acceptance
 from featnet_jax.config import RansacConfig
 from featnet_jax.errors import UserError
 from featnet_jax.evaluation.metrics import SUCCESS_RRE, SUCCESS_RTE
@@ -151,12 +152,12 @@ def describe_scans(scans: Sequence[Path], cache_dir: Path, spec: ModelSpec, s: C
 
 def _edge_settings(trajectory: Trajectory, s: ClosureSettings) -> dict[str, Any]:
     """What a loop edge's record depends on beside the two scans' features: the registration
-    settings and the trajectory (its priors)."""
+    settings, the trajectory (its priors) and the calibrated trust rules (its verdict)."""
     digest = hashlib.sha256(np.ascontiguousarray(trajectory.poses, np.float64).tobytes())
     return json.loads(json.dumps(
         {"gate": dataclasses.asdict(s.gate), "ransac": dataclasses.asdict(s.ransac),
          "icp": s.icp, "seed": s.seed, "orientation": trajectory.orientation,
-         "trajectory_sha256": digest.hexdigest()}))
+         "trajectory_sha256": digest.hexdigest(), "trust_rules": acceptance.rules_record()}))
 
 
 def check_edge_settings(edges_path: Path, settings: dict[str, Any]) -> None:
