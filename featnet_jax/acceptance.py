@@ -43,6 +43,8 @@ budget of the registration it judges.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
 from typing import NamedTuple
 
@@ -377,6 +379,14 @@ def rules_record() -> dict[str, dict]:
     must not leave old verdicts in a cache)."""
     return {f"{r:g}": {"without": rule_record(without), "with_viewpoints": rule_record(with_vp)}
             for r, (without, with_vp) in sorted(TRUST_RULES.items())}
+
+
+def rules_digest() -> str:
+    """A short SHA-256 (16 hex digits) of :func:`rules_record`: what a cache of verdicts or an
+    evaluation's ``settings.json`` records, so that results judged by other rules are not
+    reused as if judged by these."""
+    text = json.dumps(rules_record(), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def calibrated_radius(nms_radius: float) -> float:

@@ -12,7 +12,11 @@ import numpy as np
 import pytest
 
 from _cli import run_cli
+from featnet_jax import acceptance
+from featnet_jax.config import FeatNetConfig, RansacConfig
+from featnet_jax.evaluation import report
 from featnet_jax.evaluation import sensor_table as st
+from featnet_jax.evaluation.protocol import EvalSettings
 from featnet_jax.evaluation.intervals import mcnemar, paired_bootstrap_precision, wilson_interval
 from featnet_jax.sim import sensor_tests
 from featnet_jax.sim.scenes import SCENES
@@ -218,6 +222,22 @@ def test_settings_differences():
     diff = st.settings_differences(old, {"max_pairs": 2, "seed": 0, "detector_stride": 2})
     assert diff == ["max_pairs: None -> 2", "detector_stride: '(none)' -> 2"]
 
+
+
+def test_settings_name_the_trust_rules(monkeypatch):
+    """A cell's ``trusted`` column was judged by the rules of its settings: recalibrated rules
+    make its results "other settings", never reused as if judged by the new ones."""
+    def settings():
+        return report.registration_settings("synthetic", None, ["ours"], None, EvalSettings(),
+                                            None, FeatNetConfig(), RansacConfig())
+    before = settings()
+    assert before["trust_rules_sha256"] == acceptance.rules_digest()
+    assert st.settings_differences(before, settings()) == []
+    looser = {**acceptance.TRUST_RULE, "inlier_excess": 8}
+    monkeypatch.setitem(acceptance.TRUST_RULES, acceptance.RULE_NMS_RADIUS,
+                        (looser, acceptance.TRUST_RULE_VIEWPOINTS))
+    diff = st.settings_differences(before, settings())
+    assert len(diff) == 1 and diff[0].startswith("trust_rules_sha256: ")
 
 #: The cells of the end-to-end test at test sizes (tests/test_sensor_tests.py's sizes).
 TINY = {"corridor": dataclasses.replace(SCENES["corridor"], length=14.0, junctions=1),

@@ -11,6 +11,7 @@ import json
 import os
 from typing import Any, Mapping
 
+from featnet_jax import acceptance
 from featnet_jax.evaluation import metrics, plots
 from featnet_jax.evaluation.baselines import METHOD_NAMES
 from featnet_jax.evaluation.cluster_validation import TABLE1_RADIUS
@@ -61,7 +62,8 @@ def registration_settings(dataset: str, data_dir: str, methods, weights: str | N
     """What a registration evaluation ran, as ``settings.json`` records it (``experiments.evaluate``
     and ``experiments.evaluate_sensors`` write the same keys, so each reads the other's folders):
     ``eval_settings`` a ``protocol.EvalSettings``, ``config`` the ``FeatNetConfig`` used,
-    ``ransac`` the ``RansacConfig``."""
+    ``ransac`` the ``RansacConfig``; ``trust_rules_sha256`` names the trust rules that judged
+    the ``trusted`` column (:func:`featnet_jax.acceptance.rules_digest`)."""
     return {"dataset": dataset, "data_dir": data_dir, "methods": list(methods),
             "weights": weights, "trials": eval_settings.trials, "seed": eval_settings.seed,
             "max_pairs": max_pairs, "num_points": eval_settings.num_points,
@@ -69,7 +71,8 @@ def registration_settings(dataset: str, data_dir: str, methods, weights: str | N
             "nms_radius": config.nms_radius, "beta": config.beta,
             "matmul_dtype": config.matmul_dtype, "detector_nsample": config.detector_nsample,
             "detector_stride": config.detector_stride, "max_keypoints": config.max_keypoints,
-            "ransac_threshold": ransac.threshold, "ransac_max_iterations": ransac.max_iterations}
+            "ransac_threshold": ransac.threshold, "ransac_max_iterations": ransac.max_iterations,
+            "trust_rules_sha256": acceptance.rules_digest()}
 
 
 def write_registration_report(out_dir: str | os.PathLike,

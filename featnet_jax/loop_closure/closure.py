@@ -157,7 +157,8 @@ def _edge_settings(trajectory: Trajectory, s: ClosureSettings) -> dict[str, Any]
     return json.loads(json.dumps(
         {"gate": dataclasses.asdict(s.gate), "ransac": dataclasses.asdict(s.ransac),
          "icp": s.icp, "seed": s.seed, "orientation": trajectory.orientation,
-         "trajectory_sha256": digest.hexdigest(), "trust_rules": acceptance.rules_record()}))
+         "trajectory_sha256": digest.hexdigest(),
+         "trust_rules_sha256": acceptance.rules_digest()}))
 
 
 def check_edge_settings(edges_path: Path, settings: dict[str, Any]) -> None:
