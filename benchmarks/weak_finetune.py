@@ -16,6 +16,11 @@ Steps (each skipped when its output exists, so a rerun goes on):
 5. ``evaluate_sensors`` with the shipped default and with the fine-tuned weights (``--compare``:
    McNemar on success, paired bootstrap on precision), and ``evaluate --dataset=example``
    (the real Oxford pair, 30 trials) for both when ``../shared`` has it.
+
+``--curve_steps=600,1200`` also exports and evaluates those earlier checkpoints of the same run
+(``weights_STEP``, ``eval_weak_ft_STEP``, against the default on the same pairs): a curve of
+success over steps. The figure the run is judged by stays the last checkpoint's (no selection
+on the test pairs).
 """
 from __future__ import annotations
 
@@ -74,6 +79,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--root", default=None)
+    ap.add_argument("--curve_steps", default="",
+                    help="earlier full-phase steps also evaluated, e.g. 600,1200 (a curve)")
     ap.add_argument("--data", default="data/drives")
     a = ap.parse_args()
     preset = drives.DRIVES[a.drive]
@@ -87,17 +94,24 @@ def main() -> None:
     run("experiments.train", "--dataset=oxford", f"--data_dir={train_set}", f"--workdir={workdir}",
         "--init_from=default", "--set", "loss=weak", "--set", f"full_steps={a.steps}",
         "--set", f"optimizer.lr={a.lr}", "--set", "optimizer.schedule=cosine",
-        "--set", "model.num_clusters=256", "--set", f"checkpoint_every_steps={min(200, a.steps)}")
+        "--set", "model.num_clusters=256", "--set", f"checkpoint_every_steps={min(200, a.steps)}",
+        "--set", f"keep_checkpoints={a.steps // min(200, a.steps) + 1}")
     run("experiments.export_weights", f"--workdir={workdir}", f"--out={root / 'weights'}",
         "--which=latest", "--overwrite")
+    curve = [int(x) for x in a.curve_steps.split(",") if x]
+    for step in curve:
+        run("experiments.export_weights", f"--workdir={workdir / 'checkpoints' / 'full' / str(step)}",
+            f"--out={root / f'weights_{step}'}", "--overwrite")
     tests = Path("data") / f"sensor_tests_s{a.test_seed}"
     run("experiments.make_sensor_tests", f"--out={tests}", f"--pairs={a.pairs}",
         f"--seed={a.test_seed}", f"--sensors={preset.sensor}", f"--scenes={preset.scene}")
     run("experiments.evaluate_sensors", f"--data_dir={tests}", f"--output_dir={root / 'eval_default'}",
         "--methods=ours,iss_fpfh", f"--sensors={preset.sensor}", f"--scenes={preset.scene}")
-    run("experiments.evaluate_sensors", f"--data_dir={tests}", f"--output_dir={root / 'eval_weak_ft'}",
-        "--methods=ours", f"--checkpoint={root / 'weights'}", f"--sensors={preset.sensor}",
-        f"--scenes={preset.scene}", f"--compare={root / 'eval_default'}")
+    for name, weights in [(f"eval_weak_ft_{step}", f"weights_{step}") for step in curve] + [
+            ("eval_weak_ft", "weights")]:
+        run("experiments.evaluate_sensors", f"--data_dir={tests}", f"--output_dir={root / name}",
+            "--methods=ours", f"--checkpoint={root / weights}", f"--sensors={preset.sensor}",
+            f"--scenes={preset.scene}", f"--compare={root / 'eval_default'}")
     if EXAMPLE.exists():
         for name, extra in (("example_default", []),
                             ("example_weak_ft", [f"--checkpoint={root / 'weights'}"])):
