@@ -17,6 +17,8 @@ Steps (each skipped when its output exists, so a rerun goes on):
    McNemar on success, paired bootstrap on precision), and ``evaluate --dataset=example``
    (the real Oxford pair, 30 trials) for both when ``../shared`` has it.
 
+``--replay=vlp16_street:120,121`` adds drives of other scenes to the user's (GPS only as
+well), so that the fine-tune keeps seeing the streets the default was good at.
 ``--curve_steps=600,1200`` also exports and evaluates those earlier checkpoints of the same run
 (``weights_STEP``, ``eval_weak_ft_STEP``, against the default on the same pairs): a curve of
 success over steps. The figure the run is judged by stays the last checkpoint's (no selection
@@ -47,15 +49,18 @@ def run(*args: str) -> None:
     subprocess.run([sys.executable, "-m", *args], check=True, cwd=ROOT)
 
 
-def combined_drive(name: str, seeds: list[int], data: Path) -> Path:
-    """The drives of ``seeds`` as one folder: ``velodyne/`` (links to each drive's scans) and
-    ``gps.csv`` (each drive's fixes, offset by ``DRIVE_OFFSET_M`` m in x per drive)."""
-    out = data / f"{name}_user_{'_'.join(map(str, seeds))}"
+def combined_drive(drives_seeds: list[tuple[str, int]], data: Path) -> Path:
+    """The drives ``[(preset name, seed), ...]`` as one folder: ``velodyne/`` (links to each
+    drive's scans) and ``gps.csv`` (each drive's fixes, offset by ``DRIVE_OFFSET_M`` m in x per
+    drive)."""
+    names = sorted({n for n, _ in drives_seeds}, key=[n for n, _ in drives_seeds].index)
+    tag = "_".join(f"{n}_{'_'.join(str(s) for m, s in drives_seeds if m == n)}" for n in names)
+    out = data / (tag.replace(f"{names[0]}_", f"{names[0]}_user_", 1))
     if (out / "gps.csv").exists():
         return out
     (out / "velodyne").mkdir(parents=True, exist_ok=True)
     rows, k = [], 0
-    for d, seed in enumerate(seeds):
+    for d, (name, seed) in enumerate(drives_seeds):
         src = data / f"{name}_{seed}"
         run("experiments.make_drive", f"--drive={name}", f"--seed={seed}", f"--out={src}")
         gps = np.loadtxt(src / drives.GPS_FILE, delimiter=",", skiprows=1, ndmin=2)
@@ -79,6 +84,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--root", default=None)
+    ap.add_argument("--replay", default="",
+                    help="more of the user's drives of other scenes trained on beside the "
+                         "cell's, NAME:SEED,SEED;... (e.g. vlp16_street:120,121)")
     ap.add_argument("--curve_steps", default="",
                     help="earlier full-phase steps also evaluated, e.g. 600,1200 (a curve)")
     ap.add_argument("--data", default="data/drives")
@@ -86,7 +94,11 @@ def main() -> None:
     preset = drives.DRIVES[a.drive]
     root = Path(a.root or f"runs/weak_ft_{a.drive}")
     data = Path(a.data)
-    user = combined_drive(a.drive, [int(s) for s in a.drive_seeds.split(",")], data)
+    user_drives = [(a.drive, int(x)) for x in a.drive_seeds.split(",")]
+    for item in filter(None, a.replay.split(";")):   # NAME:SEED,SEED;...
+        name, seeds = item.split(":")
+        user_drives += [(name, int(x)) for x in seeds.split(",")]
+    user = combined_drive(user_drives, data)
     train_set = root / "training_set"
     run("experiments.make_training_set", f"--scans={user / 'velodyne'}",
         f"--poses={user / 'gps.csv'}", f"--out={train_set}")
