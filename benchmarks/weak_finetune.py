@@ -53,9 +53,9 @@ def combined_drive(drives_seeds: list[tuple[str, int]], data: Path) -> Path:
     """The drives ``[(preset name, seed), ...]`` as one folder: ``velodyne/`` (links to each
     drive's scans) and ``gps.csv`` (each drive's fixes, offset by ``DRIVE_OFFSET_M`` m in x per
     drive)."""
-    names = sorted({n for n, _ in drives_seeds}, key=[n for n, _ in drives_seeds].index)
-    tag = "_".join(f"{n}_{'_'.join(str(s) for m, s in drives_seeds if m == n)}" for n in names)
-    out = data / (tag.replace(f"{names[0]}_", f"{names[0]}_user_", 1))
+    names = list(dict.fromkeys(n for n, _ in drives_seeds))      # in order of first use
+    parts = [f"{n}_{'_'.join(str(s) for m, s in drives_seeds if m == n)}" for n in names]
+    out = data / "_".join([parts[0].replace(f"{names[0]}_", f"{names[0]}_user_", 1), *parts[1:]])
     if (out / "gps.csv").exists():
         return out
     (out / "velodyne").mkdir(parents=True, exist_ok=True)
@@ -75,6 +75,36 @@ def combined_drive(drives_seeds: list[tuple[str, int]], data: Path) -> Path:
     return out
 
 
+def parse_drives(ap: argparse.ArgumentParser, a: argparse.Namespace) -> list[tuple[str, int]]:
+    """``[(preset name, seed), ...]`` of ``--drive`` / ``--drive_seeds`` and ``--replay``
+    (``NAME:SEED,SEED;...``); a malformed item or an unknown preset is a usage error."""
+    items = [(a.drive, a.drive_seeds)] + [tuple(i.split(":", 1)) if ":" in i else (i, "")
+                                          for i in filter(None, a.replay.split(";"))]
+    out = []
+    for name, seeds in items:
+        if name not in drives.DRIVES:
+            ap.error(f"unknown drive {name!r}; known: {', '.join(drives.DRIVES)}")
+        try:
+            out += [(name, int(x)) for x in seeds.split(",")]
+        except ValueError:
+            ap.error(f"drive {name!r}: seeds {seeds!r} are not SEED,SEED,... integers")
+    return out
+
+
+def parse_curve(ap: argparse.ArgumentParser, a: argparse.Namespace) -> list[int]:
+    """``--curve_steps`` as integers: each a checkpointed step before ``--steps`` (checkpoints
+    every ``min(200, steps)``), else a usage error."""
+    every = min(200, a.steps)
+    try:
+        steps = [int(x) for x in a.curve_steps.split(",") if x]
+    except ValueError:
+        ap.error(f"--curve_steps={a.curve_steps!r}: not STEP,STEP,... integers")
+    bad = [s for s in steps if not 0 < s < a.steps or s % every]
+    if bad:
+        ap.error(f"--curve_steps {bad}: each must be a multiple of {every} below --steps={a.steps}")
+    return steps
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--drive", default="vlp16_garage")
@@ -91,13 +121,10 @@ def main() -> None:
                     help="earlier full-phase steps also evaluated, e.g. 600,1200 (a curve)")
     ap.add_argument("--data", default="data/drives")
     a = ap.parse_args()
+    user_drives, curve = parse_drives(ap, a), parse_curve(ap, a)
     preset = drives.DRIVES[a.drive]
     root = Path(a.root or f"runs/weak_ft_{a.drive}")
     data = Path(a.data)
-    user_drives = [(a.drive, int(x)) for x in a.drive_seeds.split(",")]
-    for item in filter(None, a.replay.split(";")):   # NAME:SEED,SEED;...
-        name, seeds = item.split(":")
-        user_drives += [(name, int(x)) for x in seeds.split(",")]
     user = combined_drive(user_drives, data)
     train_set = root / "training_set"
     run("experiments.make_training_set", f"--scans={user / 'velodyne'}",
@@ -110,7 +137,6 @@ def main() -> None:
         "--set", f"keep_checkpoints={a.steps // min(200, a.steps) + 1}")
     run("experiments.export_weights", f"--workdir={workdir}", f"--out={root / 'weights'}",
         "--which=latest", "--overwrite")
-    curve = [int(x) for x in a.curve_steps.split(",") if x]
     for step in curve:
         run("experiments.export_weights", f"--workdir={workdir / 'checkpoints' / 'full' / str(step)}",
             f"--out={root / f'weights_{step}'}", "--overwrite")

@@ -9,6 +9,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from _cli import CACHE, REPO
 
 #: the parts of benchmarks/train_step_profile.py, by their JSON prefix
@@ -48,3 +50,20 @@ def test_train_step_profile_small():
     assert sum(n for _, n in f["packed_tiers"]) == 3 * f["batch_triplets"] * f["num_clusters"]
     assert math.isclose(f["matmuls_xla_gflop"], f["point_gflop"], rel_tol=1e-3)
     assert math.isclose(f["floor_at_peak_s"], f["packed_gflop"] / f["matmul_peak_gflops"])
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--replay=nope:1"], "unknown drive 'nope'"),
+    (["--replay=vlp16_street"], "seeds '' are not"),
+    (["--drive_seeds=110,x"], "seeds '110,x' are not"),
+    (["--curve_steps=650"], "multiple of 200 below --steps=600"),
+    (["--curve_steps=600"], "multiple of 200 below --steps=600"),
+])
+def test_weak_finetune_usage_errors(args, message, tmp_path):
+    """benchmarks/weak_finetune.py refuses malformed drives and curve steps before it writes or
+    trains anything (usage error, exit 2, naming the value)."""
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "weak_finetune.py"), *args,
+                        f"--root={tmp_path / 'run'}", f"--data={tmp_path / 'data'}"], cwd=REPO,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and message in r.stderr, r.stderr[-2000:]
+    assert not (tmp_path / "run").exists() and not (tmp_path / "data").exists()

@@ -102,7 +102,8 @@ def test_rerun_resumes_from_the_cache(local_run, drive_dir, monkeypatch):
     looser = {**acceptance.TRUST_RULE, "inlier_excess": 8}
     monkeypatch.setitem(acceptance.TRUST_RULES, acceptance.RULE_NMS_RADIUS,
                         (looser, acceptance.TRUST_RULE_VIEWPOINTS))
-    with pytest.raises(UserError, match="loop edges registered with other settings.*trust_rules_sha256"):
+    with pytest.raises(UserError,
+                       match="loop edges registered with other settings.*trust_rules_sha256"):
         closure.close_loops(scans, odo, out, ModelSpec(), SETTINGS, gt=gt)
 
 
