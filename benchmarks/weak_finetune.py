@@ -19,7 +19,8 @@ Steps (each skipped when its output exists, so a rerun goes on):
 
 ``--replay=vlp16_street:120,121`` adds drives of other scenes to the user's (GPS only as
 well), so that the fine-tune keeps seeing the streets the default was good at.
-``--curve_steps=600,1200`` also exports and evaluates those earlier checkpoints of the same run
+``--set model.radius=4.0`` passes more overrides to ``train`` after the recipe's (here a wider
+ball for detector and descriptor). ``--curve_steps=600,1200`` also exports and evaluates those earlier checkpoints of the same run
 (``weights_STEP``, ``eval_weak_ft_STEP``, against the default on the same pairs): a curve of
 success over steps. The figure the run is judged by stays the last checkpoint's (no selection
 on the test pairs).
@@ -119,8 +120,14 @@ def main() -> None:
                          "cell's, NAME:SEED,SEED;... (e.g. vlp16_street:120,121)")
     ap.add_argument("--curve_steps", default="",
                     help="earlier full-phase steps also evaluated, e.g. 600,1200 (a curve)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="more train overrides after the recipe's, e.g. model.radius=4.0 (the "
+                         "ball of detector and descriptor: wider context); repeatable")
     ap.add_argument("--data", default="data/drives")
     a = ap.parse_args()
+    bad = [s for s in a.set if "=" not in s]
+    if bad:
+        ap.error(f"--set {bad}: each must be KEY=VALUE")
     user_drives, curve = parse_drives(ap, a), parse_curve(ap, a)
     preset = drives.DRIVES[a.drive]
     root = Path(a.root or f"runs/weak_ft_{a.drive}")
@@ -134,7 +141,8 @@ def main() -> None:
         "--init_from=default", "--set", "loss=weak", "--set", f"full_steps={a.steps}",
         "--set", f"optimizer.lr={a.lr}", "--set", "optimizer.schedule=cosine",
         "--set", "model.num_clusters=256", "--set", f"checkpoint_every_steps={min(200, a.steps)}",
-        "--set", f"keep_checkpoints={a.steps // min(200, a.steps) + 1}")
+        "--set", f"keep_checkpoints={a.steps // min(200, a.steps) + 1}",
+        *[x for kv in a.set for x in ("--set", kv)])
     run("experiments.export_weights", f"--workdir={workdir}", f"--out={root / 'weights'}",
         "--which=latest", "--overwrite")
     for step in curve:

@@ -58,6 +58,7 @@ def test_train_step_profile_small():
     (["--drive_seeds=110,x"], "seeds '110,x' are not"),
     (["--curve_steps=650"], "multiple of 200 below --steps=600"),
     (["--curve_steps=600"], "multiple of 200 below --steps=600"),
+    (["--set", "model.radius"], "each must be KEY=VALUE"),
 ])
 def test_weak_finetune_usage_errors(args, message, tmp_path):
     """benchmarks/weak_finetune.py refuses malformed drives and curve steps before it writes or
