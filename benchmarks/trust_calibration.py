@@ -39,6 +39,7 @@ validation set per class, scene kind, sensor and cell, for RANSAC's answer and f
 from __future__ import annotations
 
 import argparse
+import hashlib
 import itertools
 import json
 import os
@@ -63,6 +64,14 @@ from featnet_jax.preparation import Preparation, load_points, prepare  # noqa: E
 from featnet_jax.pretrained import available_weights, load_model  # noqa: E402
 from featnet_jax.registration import registration_null  # noqa: E402
 from featnet_jax.verification import verify  # noqa: E402
+
+
+def model_digest(variables, config) -> str:
+    """8 hex digits of SHA-256 over ``config`` (every field) and the parameters' bytes."""
+    h = hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode())
+    for leaf in jax.tree_util.tree_leaves(variables):
+        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    return h.hexdigest()[:8]
 
 
 def cells_of(data_dir: str) -> list[str]:
@@ -185,8 +194,11 @@ def collect(args) -> None:
                                  if args.checkpoint else "default")
     tag = f"{args.cache_tag or Path(args.data_dir).name}_{model_tag}_s" \
           f"{config.detector_stride}n{config.detector_nsample}"
-    if args.max_keypoints is not None or args.nms_radius is not None:   # the default keeps
-        tag += f"_m{config.max_keypoints}r{config.nms_radius:g}"       # its earlier caches
+    if args.max_keypoints is not None or args.nms_radius is not None:
+        tag += f"_m{config.max_keypoints}r{config.nms_radius:g}"
+    # and the network itself (parameters and full config), so that weights of one name changed
+    # since (e.g. another ball radius in the default's config) never reuse stale features
+    tag += f"_{model_digest(variables, config)}"
     cache = CloudCache(args.data_dir, args.cache_dir, variables, config, tag)
     cells = cells_of(args.data_dir)
     if not cells:
