@@ -60,6 +60,7 @@ from featnet_jax.features import Features  # noqa: E402
 from featnet_jax.free_space import free_space_check  # noqa: E402
 from featnet_jax.geometry import rre_deg, rte  # noqa: E402
 from featnet_jax.pipeline import estimate, extract_features  # noqa: E402
+from featnet_jax.preparation import PREPARATION_REVISION  # noqa: E402
 from featnet_jax.preparation import Preparation, load_points, prepare  # noqa: E402
 from featnet_jax.pretrained import available_weights, load_model  # noqa: E402
 from featnet_jax.registration import registration_null  # noqa: E402
@@ -198,7 +199,7 @@ def collect(args) -> None:
         tag += f"_m{config.max_keypoints}r{config.nms_radius:g}"
     # and the network itself (parameters and full config), so that weights of one name changed
     # since (e.g. another ball radius in the default's config) never reuse stale features
-    tag += f"_{model_digest(variables, config)}"
+    tag += f"_{model_digest(variables, config)}_p{PREPARATION_REVISION}"
     cache = CloudCache(args.data_dir, args.cache_dir, variables, config, tag)
     cells = cells_of(args.data_dir)
     if not cells:

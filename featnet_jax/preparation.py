@@ -55,6 +55,12 @@ VIEWPOINT_MODES = ("auto", "origin", "none")
 #: (datasets/pipeline.py): below this a cloud is as the training clouds were; hand-held and
 #: tilted Lidars (~10 deg) are above it.
 AUTO_MIN_TILT_DEG = 5.0
+#: Revision of what :func:`prepare` makes of the same input and settings; caches of prepared
+#: clouds or their features record it, so that a change never reuses stale ones (2: the points
+#: in random order always, not only when subsampled).
+PREPARATION_REVISION = 2
+#: Seed of the fixed pseudo-random order :func:`prepare` gives a cloud it does not subsample.
+ORDER_SEED = 20181008
 
 
 @dataclasses.dataclass(frozen=True)
@@ -266,8 +272,10 @@ def prepare(points: np.ndarray, rng: np.random.Generator,
     when it would keep at least :data:`ALREADY_VOXELISED_SHARE` of the points: the cloud is
     already at that spacing); the levelling of :func:`levelling_of` (a rotation about the
     local origin, float64; its estimate draws from its own seeded generator, not ``rng``); a
-    random subset of ``preparation.num_points`` points (in random order, drawn by ``rng``)
-    when there are more; then the cast to float32.
+    random subset of ``preparation.num_points`` points in random order (drawn by ``rng``) when
+    there are more, else the points in a fixed pseudo-random order (:data:`ORDER_SEED`: the same
+    for every cloud of that size, so that a moved copy of a cloud is prepared alike); then the
+    cast to float32.
 
     Args:
       points: (N, 3) float32 or float64, metres, in the caller's frame.
@@ -275,8 +283,8 @@ def prepare(points: np.ndarray, rng: np.random.Generator,
       preparation: the settings. name: the cloud's name in messages.
       min_points: the fewest points the network takes (``FeatNetConfig.min_points``).
     Returns:
-      :class:`PreparedCloud`; its ``points`` are ``rotation @ (points - origin)`` (cast), just
-      ``points - origin`` when no step changes the cloud.
+      :class:`PreparedCloud`; its ``points`` are ``rotation @ (points - origin)`` (cast) in
+      random order, just ``points - origin`` permuted when no step changes the cloud.
     Raises:
       PointCloudError: no point is left after the range crop, or the range crop, the
         VoxelGrid or the random subset leaves fewer than ``min_points`` of a cloud that had as
@@ -316,6 +324,12 @@ def prepare(points: np.ndarray, rng: np.random.Generator,
                     "pass a larger --num_points (0: all points)")
         local = local[rng.permutation(len(local))[:preparation.num_points]]
         steps.append(("random_subset", len(local)))
+    else:
+        # random order whatever the count: the ball query keeps the first ``nsample`` in-radius
+        # points in index order, so a spatially sorted cloud (the VoxelGrid's voxel order, a
+        # scan's ring order) would give every ball a one-sided sample of its neighbourhood.
+        # A fixed permutation per size, so that a moved copy of a cloud is prepared alike.
+        local = local[np.random.default_rng(ORDER_SEED).permutation(len(local))]
     points = np.ascontiguousarray(local, np.float32)
     return PreparedCloud(points, origin, tuple(steps), levelling,
                          local_viewpoint(points, origin, levelling, preparation.viewpoint))

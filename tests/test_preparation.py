@@ -10,10 +10,15 @@ from featnet_jax.errors import PointCloudError
 from featnet_jax.preparation import Preparation
 
 
+def _rows(a: np.ndarray) -> np.ndarray:
+    """The rows of ``a (N, 3)`` in lexicographic order (to compare clouds as sets)."""
+    return a[np.lexsort(a.T[::-1])]
+
+
 def test_prepare_steps_and_as_given():
     pts = np.random.default_rng(0).uniform(-20, 20, (3000, 3)).astype(np.float32)
     c = preparation.prepare(pts, np.random.default_rng(0), Preparation(voxel_size=0.0))
-    np.testing.assert_array_equal(c.points, pts)           # no step: the cloud as given
+    np.testing.assert_array_equal(_rows(c.points), _rows(pts))   # no step: the points as given
     assert c.steps == (("input", 3000),) and not c.origin.any()
     c = preparation.prepare(pts, np.random.default_rng(0),
                             Preparation(max_range=15.0, voxel_size=2.0, num_points=500))
@@ -27,6 +32,22 @@ def test_prepare_steps_and_as_given():
         preparation.prepare(pts + 100, np.random.default_rng(0), Preparation(max_range=1))
     with pytest.raises(PointCloudError, match="must be >= 0"):
         Preparation(voxel_size=-1)
+
+
+def test_prepared_points_in_random_order():
+    """The ball query keeps each ball's first ``nsample`` in-radius points in index order, so
+    a cloud kept in the VoxelGrid's voxel order (or a scan's ring order) would give every ball
+    a one-sided sample: the prepared points come in random order however few they are."""
+    lattice = np.stack(np.meshgrid(np.arange(30), np.arange(30), np.arange(4),
+                                   indexing="ij"), -1).reshape(-1, 3).astype(np.float64)
+    raw = np.repeat(lattice * 0.2 + 0.1, 3, axis=0) + 0.01          # several points per voxel
+    c = preparation.prepare(raw, np.random.default_rng(0), Preparation(level="off"))
+    assert c.steps[-1][0] == "voxel_grid" and len(c.points) == 30 * 30 * 4 < 16384
+    first = c.points[:64]
+    # voxel order would put the first 64 points in the lowest x column (x < 0.2 m); random
+    # order spreads them over the whole 6 m extent
+    assert np.ptp(first[:, 0]) > 3.0 and np.ptp(first[:, 1]) > 3.0
+    assert not np.array_equal(c.points, preparation.voxel_grid(raw, 0.2).astype(np.float32))
 
 
 def test_voxel_grid_is_the_mean_per_voxel():
@@ -64,7 +85,7 @@ def test_voxel_grid_skipped_for_a_cloud_already_at_its_spacing():
     spaced = ((lattice + 0.5) * preparation.VOXEL_SIZE).astype(np.float32)   # one per voxel
     c = preparation.prepare(spaced, rng, Preparation(num_points=0))
     assert c.steps[-1] == ("voxel_grid_skipped", len(spaced))
-    np.testing.assert_array_equal(c.points, spaced)
+    np.testing.assert_array_equal(_rows(c.points), _rows(spaced))
     raw = np.repeat(spaced, 4, axis=0) + rng.normal(0, 0.02, (4 * len(spaced), 3))
     c = preparation.prepare(raw, rng, Preparation(num_points=0))
     assert c.steps[-1][0] == "voxel_grid"

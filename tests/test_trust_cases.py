@@ -5,14 +5,20 @@ the per-sensor simulator (featnet_jax.sim.sensor_tests.scan_pair) and registered
 
 - a correct answer, trusted: a hand-held OS0-128 pair in an indoor hall;
 - aliased answers the count-only rule of issue 18 trusted (inlier excess >= 16) and the rule
-  refuses: a parking garage pair registered one column bay off with 51 inliers against 0 by
-  chance, and a hand-held corridor pair slid along the corridor;
+  refuses: parking garage pairs registered some bays off (free space seen through), and a
+  hand-held corridor pair slid along the corridor (its inliers one row of the repeated walls);
 - clouds of different places: two garages of different layouts (50 inliers beyond chance, a
   bay grid that lines up), and a hall against a garage;
 - with the scans' viewpoints (``Preparation(viewpoint=...)``, the rule with free space,
-  ``TRUST_RULE_VIEWPOINTS``): two garage pairs registered a bay off that the rule without
+  ``TRUST_RULE_VIEWPOINTS``): a garage pair registered a bay off that the rule without
   viewpoints trusts, refused because the answer puts 9 % or more of the points where the other
   sensor saw through; the hall pair still trusted.
+
+Since ``prepare`` returns the points in random order (PREPARATION_REVISION 2; before, a cloud
+of at most 16,384 points kept the VoxelGrid's order and every ball a one-sided sample), three
+garage cases drawn before no longer alias (they register correctly, or the rule without
+viewpoints already refuses them); the aliased cases were drawn again from the same set under
+the fixed preparation.
 
 The cases were drawn from the calibration set's records at the keypoint budget the rule was
 calibrated with, r_nms 0.5 m (:data:`CASE_NMS_RADIUS`, the default's), and are registered at
@@ -84,8 +90,9 @@ def test_correct_hall_pair_is_trusted(model):
 
 
 @pytest.mark.parametrize("cell,pair,why", [
-    ("hdl64e/parking_garage", 10, "the inliers lie along one line"),
-    ("os0_128/corridor", 10, "registration not trusted"),
+    ("os1_64/parking_garage", 5, "the answer contradicts what the sensors saw"),
+    ("hdl32e/parking_garage", 7, "the answer contradicts what the sensors saw"),
+    ("os0_128/corridor", 8, "one row of a repeated structure"),
 ])
 def test_aliased_pairs_are_refused(model, cell, pair, why):
     r = _register(model, _cloud(cell, 2 * pair + 1), _cloud(cell, 2 * pair))
@@ -119,8 +126,7 @@ def _register_seen(model, cell, pair):
                              preparation_tgt=Preparation(viewpoint=_viewpoint(cell, tgt)))
 
 
-@pytest.mark.parametrize("cell,pair", [("hdl32e/parking_garage", 8),
-                                       ("vlp16/parking_garage", 5)])
+@pytest.mark.parametrize("cell,pair", [("vlp16/parking_garage", 5)])
 def test_free_space_refuses_garages_one_bay_off(model, cell, pair):
     r = _register_seen(model, cell, pair)
     T = _truth(cell, pair)
@@ -147,12 +153,10 @@ def candidate_model():
 @pytest.mark.parametrize("cell,pair,correct,why", [
     ("vlp16/parking_garage", 4, True, None),
     ("vlp16/parking_garage", 5, False, "the other sensor saw through"),     # a bay off
-    ("hdl64e/parking_garage", 5, False, "a second, distinct RANSAC answer"),
 ])
 def test_cases_at_the_candidate_budget(candidate_model, cell, pair, correct, why):
-    """Garage pairs of the same set at r_nms 0.3 m: a correct answer trusted, and two wrong ones
-    that the count-only rule would trust (inlier excess 39 and 99) refused, one by the free
-    space of the scans' own frames, one by a second RANSAC answer as strong as the best."""
+    """Garage pairs of the same set at r_nms 0.3 m: a correct answer trusted, and a wrong one
+    that the count-only rule would trust refused by the free space of the scans' own frames."""
     r = _register(candidate_model, _cloud(cell, 2 * pair + 1), _cloud(cell, 2 * pair))
     T = _truth(cell, pair)
     assert is_success(rte(r.transform, T), rre_deg(r.transform, T)) == correct

@@ -43,7 +43,7 @@ from featnet_jax.loop_closure import consistency, metrics, pose_graph, scan_cach
 from featnet_jax.loop_closure.engine import run_tasks
 from featnet_jax.loop_closure.tasks import (ModelSpec, PairTask, PriorGate, ScanTask,
                                             describe_scan, model, register_pair)
-from featnet_jax.preparation import Preparation
+from featnet_jax.preparation import PREPARATION_REVISION, Preparation
 from featnet_jax.trajectories import Trajectory, relative, write_trajectory
 
 #: The run folder's files.
@@ -133,7 +133,8 @@ def _read_edges(path: Path) -> dict[tuple[int, int], dict]:
 def _cache_settings(spec: ModelSpec, s: ClosureSettings) -> dict[str, Any]:
     return {"checkpoint": spec.checkpoint, "weights": spec.weights,
             "config": dataclasses.asdict(model(spec)[1]),
-            "preparation": dataclasses.asdict(s.preparation), "seed": s.seed, "cols": s.cols}
+            "preparation": dataclasses.asdict(s.preparation),
+            "preparation_revision": PREPARATION_REVISION, "seed": s.seed, "cols": s.cols}
 
 
 def describe_scans(scans: Sequence[Path], cache_dir: Path, spec: ModelSpec, s: ClosureSettings,
