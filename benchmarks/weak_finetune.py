@@ -20,10 +20,10 @@ Steps (each skipped when its output exists, so a rerun goes on):
 ``--replay=vlp16_street:120,121`` adds drives of other scenes to the user's (GPS only as
 well), so that the fine-tune keeps seeing the streets the default was good at.
 ``--set model.radius=4.0`` passes more overrides to ``train`` after the recipe's (here a wider
-ball for detector and descriptor). ``--curve_steps=600,1200`` also exports and evaluates those earlier checkpoints of the same run
-(``weights_STEP``, ``eval_weak_ft_STEP``, against the default on the same pairs): a curve of
-success over steps. The figure the run is judged by stays the last checkpoint's (no selection
-on the test pairs).
+ball for detector and descriptor). ``--curve_steps=600,1200`` also exports and evaluates those
+earlier checkpoints of the same run (``weights_STEP``, ``eval_weak_ft_STEP``, against the
+default on the same pairs): a curve of success over steps. The figure the run is judged by stays
+the last checkpoint's (no selection on the test pairs).
 """
 from __future__ import annotations
 

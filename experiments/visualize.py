@@ -27,7 +27,7 @@ from featnet_jax.errors import UserError
 from featnet_jax.evaluation.plots import plot_attention
 from featnet_jax.features import valid_rows
 from featnet_jax.pipeline import extract_features, point_attention
-from featnet_jax.preparation import load_points, prepare
+from featnet_jax.preparation import fixed_order, load_points, only_reordered, prepare
 from featnet_jax.pretrained import load_model
 
 FLAGS = flags.FLAGS
@@ -38,7 +38,10 @@ flags.DEFINE_integer("cols", None, "Columns of a float32 .bin file (3, 4 or 6; d
 define_model_flags()
 define_preparation_flags()
 flags.DEFINE_integer("seed", 0, "Seed of the random subset.")
-flags.DEFINE_string("save_attention", None, "Also save the attention of every point (.npy, (N,)).")
+flags.DEFINE_string("save_attention", None, "Also save the attention of every point (.npy, (N,)): "
+                    "in the file's row order when the preparation keeps every point (e.g. "
+                    "--voxel_size=0 on a cloud of at most --num_points), else per row of the "
+                    "prepared cloud.")
 
 
 def main(argv):
@@ -61,7 +64,11 @@ def main(argv):
     plot_attention(points, attention, FLAGS.out, kp,
                    title=f"{FLAGS.cloud}: attention and {len(kp)} keypoints")
     if FLAGS.save_attention:
-        np.save(FLAGS.save_attention, attention.astype(np.float32))   # rows of the prepared cloud
+        rows = np.asarray(attention, np.float32)
+        if only_reordered(cloud):            # every input point kept: back in the file's order
+            rows = np.empty_like(rows)
+            rows[fixed_order(len(rows))] = attention
+        np.save(FLAGS.save_attention, rows)   # else rows of the prepared cloud
     q = np.quantile(attention, [0.0, 0.5, 0.99, 1.0])
     print(f"{FLAGS.cloud}: {len(points)} points, {len(kp)} keypoints (weights: {wname})")
     print(f"attention min {q[0]:.4g}, median {q[1]:.4g}, 99th pct {q[2]:.4g}, max {q[3]:.4g}")

@@ -261,6 +261,18 @@ def _check_left(name: str, happened: str, before: int, after: int, min_points: i
                               f"network needs; {remedy}")
 
 
+def fixed_order(n: int) -> np.ndarray:
+    """``(n,)`` int: the pseudo-random order :func:`prepare` gives a cloud of ``n`` points that
+    it does not subsample (:data:`ORDER_SEED`); ``prepared[i]`` is row ``fixed_order(n)[i]``."""
+    return np.random.default_rng(ORDER_SEED).permutation(n)
+
+
+def only_reordered(cloud: "PreparedCloud") -> bool:
+    """Whether :func:`prepare` kept every point of the input, one row each (no range crop,
+    VoxelGrid or subset): its rows are then the input's in :func:`fixed_order`."""
+    return all(step in ("input", "voxel_grid_skipped") for step, _ in cloud.steps)
+
+
 def prepare(points: np.ndarray, rng: np.random.Generator,
             preparation: Preparation = Preparation(), name: str = "cloud",
             min_points: int = FeatNetConfig.min_points) -> PreparedCloud:
@@ -329,7 +341,7 @@ def prepare(points: np.ndarray, rng: np.random.Generator,
         # points in index order, so a spatially sorted cloud (the VoxelGrid's voxel order, a
         # scan's ring order) would give every ball a one-sided sample of its neighbourhood.
         # A fixed permutation per size, so that a moved copy of a cloud is prepared alike.
-        local = local[np.random.default_rng(ORDER_SEED).permutation(len(local))]
+        local = local[fixed_order(len(local))]
     points = np.ascontiguousarray(local, np.float32)
     return PreparedCloud(points, origin, tuple(steps), levelling,
                          local_viewpoint(points, origin, levelling, preparation.viewpoint))

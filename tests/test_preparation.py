@@ -48,6 +48,14 @@ def test_prepared_points_in_random_order():
     # order spreads them over the whole 6 m extent
     assert np.ptp(first[:, 0]) > 3.0 and np.ptp(first[:, 1]) > 3.0
     assert not np.array_equal(c.points, preparation.voxel_grid(raw, 0.2).astype(np.float32))
+    assert not preparation.only_reordered(c)
+    # a cloud kept whole is the input's rows in fixed_order: a moved copy is prepared alike
+    pts = np.random.default_rng(3).uniform(-20, 20, (3000, 3)).astype(np.float32)
+    kept = preparation.prepare(pts, np.random.default_rng(0), Preparation(voxel_size=0.0))
+    moved = preparation.prepare(pts + 7.0, np.random.default_rng(1), Preparation(voxel_size=0.0))
+    assert preparation.only_reordered(kept)
+    np.testing.assert_array_equal(kept.points, pts[preparation.fixed_order(len(pts))])
+    np.testing.assert_allclose(moved.points, kept.points + 7.0, atol=1e-5)
 
 
 def test_voxel_grid_is_the_mean_per_voxel():
