@@ -9,9 +9,10 @@ loop_closure``'s defaults; cached features and edges are reused, so a rerun afte
 on), and one row per run is printed as a Markdown table: scans, candidates, trusted edges, wrong
 trusted edges, true revisits closed, odometry and optimised APE (evo, SE(3)-aligned) and their
 ratio, and the cost per scan and per candidate. ``--json`` also writes the rows.
-``--nms_radius`` runs the default weights at another r_nms (metres; README's figures are at
-their config's 0.5 m): give each budget its own ``--runs_dir``, since cached features are
-reused.
+``--nms_radius`` runs the weights at another r_nms (metres; README's figures are at their
+config's 0.5 m), ``--checkpoint`` other weights than the shipped default; cached features are
+reused only for the same network, config and preparation (their settings record a digest of
+the weights), so one ``--runs_dir`` per model keeps both.
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from featnet_jax.config import inference_config  # noqa: E402
 from featnet_jax.loop_closure.closure import ClosureSettings, close_loops, list_scans  # noqa: E402
 from featnet_jax.loop_closure.tasks import ModelSpec  # noqa: E402
-from featnet_jax.pretrained import load_default  # noqa: E402
+from featnet_jax.pretrained import load_default, load_model  # noqa: E402
 from featnet_jax.sim import drives  # noqa: E402
 from featnet_jax.trajectories import read_trajectory  # noqa: E402
 
@@ -71,9 +72,14 @@ def main() -> None:
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
     ap.add_argument("--nms_radius", type=float, default=None,
                     help="r_nms of the default weights, metres (default: their config's)")
+    ap.add_argument("--checkpoint", default=None,
+                    help="weights to run instead of the shipped default (a directory or file)")
     a = ap.parse_args()
-    spec = (ModelSpec() if a.nms_radius is None else
-            ModelSpec(config=inference_config(load_default()[1], nms_radius=a.nms_radius)))
+    config = None
+    if a.nms_radius is not None:
+        base = load_model(a.checkpoint, None)[1] if a.checkpoint else load_default()[1]
+        config = inference_config(base, nms_radius=a.nms_radius)
+    spec = ModelSpec(checkpoint=a.checkpoint, config=config)
     rows = []
     for name in a.drives.split(","):
         for seed in map(int, a.seeds.split(",")):

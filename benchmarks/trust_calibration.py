@@ -39,7 +39,6 @@ validation set per class, scene kind, sensor and cell, for RANSAC's answer and f
 from __future__ import annotations
 
 import argparse
-import hashlib
 import itertools
 import json
 import os
@@ -62,17 +61,9 @@ from featnet_jax.geometry import rre_deg, rte  # noqa: E402
 from featnet_jax.pipeline import estimate, extract_features  # noqa: E402
 from featnet_jax.preparation import PREPARATION_REVISION  # noqa: E402
 from featnet_jax.preparation import Preparation, load_points, prepare  # noqa: E402
-from featnet_jax.pretrained import available_weights, load_model  # noqa: E402
+from featnet_jax.pretrained import available_weights, load_model, model_digest  # noqa: E402
 from featnet_jax.registration import registration_null  # noqa: E402
 from featnet_jax.verification import verify  # noqa: E402
-
-
-def model_digest(variables, config) -> str:
-    """8 hex digits of SHA-256 over ``config`` (every field) and the parameters' bytes."""
-    h = hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode())
-    for leaf in jax.tree_util.tree_leaves(variables):
-        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
-    return h.hexdigest()[:8]
 
 
 def cells_of(data_dir: str) -> list[str]:

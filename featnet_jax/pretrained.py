@@ -273,6 +273,16 @@ def read_digests(directory: str | os.PathLike | None = None) -> dict[str, str]:
     return digests
 
 
+def model_digest(variables: Any, config: FeatNetConfig) -> str:
+    """8 hex digits of SHA-256 over ``config`` (every field) and the parameters' bytes: what a
+    cache of features records, so that features of other weights (or of the same weights under
+    another config, such as another cluster ball) are not reused as these."""
+    h = hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode())
+    for leaf in jax.tree_util.tree_leaves(variables):
+        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    return h.hexdigest()[:8]
+
+
 def file_digest(path: Path) -> str:
     """SHA-256 hex digest of the file ``path``."""
     return hashlib.sha256(path.read_bytes()).hexdigest()

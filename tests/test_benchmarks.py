@@ -68,21 +68,3 @@ def test_weak_finetune_usage_errors(args, message, tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and message in r.stderr, r.stderr[-2000:]
     assert not (tmp_path / "run").exists() and not (tmp_path / "data").exists()
-
-
-def test_trust_calibration_cache_names_the_network():
-    """trust_calibration's feature cache is named by the network's parameters and full config:
-    the same weights with another ball radius (or other parameters) never reuse its features."""
-    import dataclasses
-
-    import jax
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    from trust_calibration import model_digest
-
-    from featnet_jax.pretrained import load_model
-    variables, config, _ = load_model(None, None)
-    digest = model_digest(variables, config)
-    assert digest == model_digest(variables, config) and len(digest) == 8
-    assert model_digest(variables, dataclasses.replace(config, radius=config.radius * 2)) != digest
-    other = jax.tree_util.tree_map(lambda x: x * 1.001, variables)
-    assert model_digest(other, config) != digest

@@ -383,3 +383,18 @@ def test_export_weights_help_examples_write_to_new_folders():
     assert r.returncode == 0, r.stderr
     examples = re.findall(r"--out=(\S+)", r.stdout.split("flags:")[0])
     assert examples and not any("featnet_jax" in e for e in examples), examples
+
+
+def test_model_digest_names_the_network():
+    """model_digest (what trust_calibration's feature cache name and the loop closure's feature
+    cache record) changes with the parameters and with any config field: the same weights with
+    another ball radius never reuse another's features."""
+    import dataclasses
+
+    from featnet_jax.pretrained import model_digest
+    variables, config = load_default()
+    digest = model_digest(variables, config)
+    assert digest == model_digest(variables, config) and len(digest) == 8
+    assert model_digest(variables, dataclasses.replace(config, radius=config.radius * 2)) != digest
+    other = jax.tree_util.tree_map(lambda x: x * 1.001, variables)
+    assert model_digest(other, config) != digest

@@ -44,6 +44,7 @@ from featnet_jax.loop_closure.engine import run_tasks
 from featnet_jax.loop_closure.tasks import (ModelSpec, PairTask, PriorGate, ScanTask,
                                             describe_scan, model, register_pair)
 from featnet_jax.preparation import PREPARATION_REVISION, Preparation
+from featnet_jax.pretrained import model_digest
 from featnet_jax.trajectories import Trajectory, relative, write_trajectory
 
 #: The run folder's files.
@@ -131,8 +132,8 @@ def _read_edges(path: Path) -> dict[tuple[int, int], dict]:
 
 
 def _cache_settings(spec: ModelSpec, s: ClosureSettings) -> dict[str, Any]:
-    return {"checkpoint": spec.checkpoint, "weights": spec.weights,
-            "config": dataclasses.asdict(model(spec)[1]),
+    variables, config = model(spec)
+    return {"model_sha256": model_digest(variables, config), "config": dataclasses.asdict(config),
             "preparation": dataclasses.asdict(s.preparation),
             "preparation_revision": PREPARATION_REVISION, "seed": s.seed, "cols": s.cols}
 
