@@ -145,6 +145,10 @@ def define_model_flags() -> None:
                        "(default from the weights' config: 0.5). The answer is judged by the "
                        "trust rule calibrated at the nearest of "
                        + ", ".join(f"{r:g}" for r in sorted(TRUST_RULES)) + " m.")
+    flags.DEFINE_float("cluster_radius", None, "The cluster ball of the detector and the "
+                       "descriptor, metres (default from the weights' config: 4.0 for the "
+                       "shipped default, trained at the paper's 2.0). The trust rules were "
+                       "calibrated at the default's.")
     flags.DEFINE_float("beta", None, "Drop keypoints with attention < beta * max attention "
                        "(default from the weights' config: 0.01).")
     flags.DEFINE_integer("max_keypoints", None, "Keypoints kept per cloud, M (default 1024).")
@@ -167,7 +171,7 @@ def inference_config_from_flags(config):
     from featnet_jax.config import inference_config
     f = flags.FLAGS
     return inference_config(config, f.nms_radius, f.beta, f.max_keypoints, f.matmul_dtype,
-                            f.detector_nsample, f.detector_stride)
+                            f.detector_nsample, f.detector_stride, f.cluster_radius)
 
 
 def parse_methods(text: str, valid, flag: str) -> list[str]:

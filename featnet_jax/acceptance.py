@@ -32,9 +32,9 @@ answers, most of them overlapping pairs registered one repetition off (aliasing)
 other places of one layout grid. :class:`TrustEvidence` adds the checks of
 :mod:`featnet_jax.verification`; :func:`rule_for` picks the rule for what is known. With both
 clouds' viewpoints (raw scans: :mod:`featnet_jax.free_space`), :data:`TRUST_RULE_VIEWPOINTS`, the
-guard and a calibrated score of ten statistics, free space among them (held-out cells: 0.5 % of
-wrong answers and 70.9 % of correct ones trusted); without, :data:`TRUST_RULE`, bounds on four
-statistics (1.3 % and 63.9 %). Both fitted by ``benchmarks/trust_calibration.py``
+guard and a calibrated score of ten statistics, free space among them (held-out cells: 0.28 %
+of wrong answers and 70.3 % of correct ones trusted); without, :data:`TRUST_RULE`, bounds on two
+statistics (0.87 % and 70.9 %). Both fitted by ``benchmarks/trust_calibration.py``
 (docs/trust_calibration.md) at r_nms = 0.5 m; the counts they read move with the keypoint
 budget, so :data:`TRUST_RULES` holds a pair of rules per calibrated budget (also r_nms = 0.3 m:
 :data:`TRUST_RULE_R03`, :data:`TRUST_RULE_VIEWPOINTS_R03`) and :func:`rule_for` takes the
@@ -254,13 +254,15 @@ def evidence_of_record(record: dict, mode: str = "ransac") -> TrustEvidence:
 
 
 #: The trust rule: every bound must hold (``name: threshold``; the direction per
-#: :data:`TRUST_STATISTICS`). Fitted by ``benchmarks/trust_calibration.py analyse`` on the
-#: seed-2 per-sensor cells (the statistics chosen by two-fold cross-validation there, the
-#: thresholds rounded); its figures on the seed-3 cells: docs/trust_calibration.md.
-#: ``inlier_excess >= 16`` is the count-only rule of issue 18, kept as the guard against
-#: clouds of other places; the others catch aliasing.
-TRUST_RULE: dict[str, float] = {"inlier_excess": 16, "mode_ratio": 0.50, "spread_share": 0.49,
-                                "icp_shift_m": 0.82}
+#: :data:`TRUST_STATISTICS`). Fitted by ``benchmarks/trust_calibration.py analyse`` for the
+#: shipped default (the 4 m cluster ball) on the seed-3 and -4 per-sensor cells collected with
+#: the fixed preparation (``PREPARATION_REVISION`` 2; 2,760 pairs; the statistics chosen by
+#: two-fold cross-validation there; six significant digits); on the seed-5 and -6 cells it
+#: trusts 70.9 % of the correct answers and 0.87 % of the wrong ones (BUILD_NOTES.md section 9,
+#: "The re-check with the fixed preparation"; docs/trust_calibration.md). With the 4 m ball the
+#: right answer stands far above the chance consensus, so a high count (``inlier_excess``)
+#: does the work; ``icp_shift_m`` catches an answer the dense clouds do not hold.
+TRUST_RULE: dict[str, float] = {"inlier_excess": 46, "icp_shift_m": 0.709562}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -311,27 +313,30 @@ class ScoredRule(NamedTuple):
 
 
 #: The trust rule when both viewpoints are known (raw scans in their sensor frames), so that the
-#: free-space statistics are: fitted by ``benchmarks/trust_calibration.py analyse
-#: --viewpoints_only`` on the seed-2 cells (docs/trust_calibration.md).
+#: free-space statistics are: fitted as :data:`TRUST_RULE` with ``--viewpoints_only`` (2,600
+#: pairs of seeds 3 and 4); on seeds 5 and 6 it trusts 70.3 % of the correct answers and 0.28 %
+#: of the wrong ones.
 TRUST_RULE_VIEWPOINTS: dict[str, float] | ScoredRule = ScoredRule(
     {"inlier_excess": 16},
     TrustScore(names=("inlier_excess", "mode_lead", "mode_ratio", "inlier_spread",
                       "spread_share", "fitness_gain", "icp_shift_m", "icp_shift_deg",
                       "free_space", "free_space_lead"),
-               mean=(35.38, 22.96, -0.5085, 6.255, 0.621, -0.01762, -0.9464, -2.594,
-                     -0.04433, 0.0577),
-               scale=(23.35, 22.04, 0.2396, 3.337, 0.261, 0.03913, 1.149, 3.465, 0.04702,
-                      0.0933),
-               weights=(-0.01257, 0.1424, 0.6035, 1.103, 0.7137, 1.221, 1.896, 0.3159, 2.949,
-                        1.54),
-               bias=-1.479, threshold=1.234))
+               mean=(51.188, 37.9771, -0.480647, 5.82534, 0.624156, -0.036522, -0.724816,
+                     -2.7496, -0.0453966, 0.0676028),
+               scale=(43.6327, 42.6025, 0.28135, 3.53545, 0.316783, 0.0760597, 0.914138,
+                      3.59239, 0.0455749, 0.087453),
+               weights=(-0.253116, 2.18312, 0.297111, 0.857788, 0.686836, -0.0273031, 1.99525,
+                        0.725777, 1.3204, 0.510696),
+               bias=-0.0127122, threshold=2.75213))
 
 
 #: The keypoint budget (r_nms, metres) at which :data:`TRUST_RULE` and
 #: :data:`TRUST_RULE_VIEWPOINTS` were fitted (the push-broom weights' 0.5 m).
 RULE_NMS_RADIUS = 0.5
 
-#: The trust rule without viewpoints for r_nms = 0.3 m: bounds fitted by
+#: The trust rule without viewpoints for r_nms = 0.3 m, fitted for the earlier default (the
+#: same weights with the paper's 2 m ball) before the preparation fix, not refitted since
+#: (BUILD_NOTES.md section 9): bounds fitted by
 #: ``benchmarks/trust_calibration.py analyse`` on the seed-2, -3 and -4 cells collected at
 #: ``--nms_radius 0.3`` (4,140 pairs), read once on the seed-5 cells (BUILD_NOTES.md section 9:
 #: 55.2 % of correct answers and 1.7 % of wrong ones trusted; with viewpoints, the rule below,

@@ -184,25 +184,30 @@ MIN_KEYPOINTS = 3
 def inference_config(config: FeatNetConfig, nms_radius: float | None = None,
                      beta: float | None = None, max_keypoints: int | None = None,
                      matmul_dtype: str | None = None, detector_nsample: int | None = None,
-                     detector_stride: int | None = None) -> FeatNetConfig:
+                     detector_stride: int | None = None, radius: float | None = None
+                     ) -> FeatNetConfig:
     """``config`` with the given inference settings replaced (None keeps the config's value).
 
     Args:
       nms_radius: r_nms, metres (> 0). beta: attention threshold factor (>= 0).
       max_keypoints: M (>= :data:`MIN_KEYPOINTS`). matmul_dtype: one of ``MATMUL_DTYPES``.
       detector_nsample, detector_stride: the detector's work (FeatNetConfig fields).
+      radius: the cluster ball of the detector and the descriptor, metres (> 0; the paper's
+        2 m, the shipped default's 4 m). Cluster coordinates are divided by it, so weights
+        apply at any radius, seeing a wider or narrower neighbourhood at the same samples.
     Raises:
       UserError: a setting out of range, naming it.
     """
     kw = {k: v for k, v in dict(nms_radius=nms_radius, beta=beta, max_keypoints=max_keypoints,
                                  matmul_dtype=matmul_dtype, detector_nsample=detector_nsample,
-                                 detector_stride=detector_stride).items() if v is not None}
+                                 detector_stride=detector_stride, radius=radius).items()
+          if v is not None}
     if (not kw.get("nms_radius", 1.0) > 0 or not kw.get("beta", 0.0) >= 0   # NaN fails too
-            or not math.isfinite(kw.get("nms_radius", 1.0))
-            or not math.isfinite(kw.get("beta", 0.0))
+            or not kw.get("radius", 1.0) > 0
+            or not all(math.isfinite(kw.get(k, 1.0)) for k in ("nms_radius", "beta", "radius"))
             or kw.get("max_keypoints", MIN_KEYPOINTS) < MIN_KEYPOINTS):
         raise UserError(f"invalid inference settings {kw}: need finite nms_radius > 0, finite "
-                        f"beta >= 0, max_keypoints >= {MIN_KEYPOINTS}")
+                        f"beta >= 0, finite radius > 0, max_keypoints >= {MIN_KEYPOINTS}")
     try:
         return config.replace(**kw)
     except ValueError as e:   # FeatNetConfig's own checks (e.g. an unknown matmul_dtype)

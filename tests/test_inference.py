@@ -292,6 +292,7 @@ def test_detector_work_flags_out_of_range_are_user_errors():
 @pytest.mark.parametrize("kw", [dict(nms_radius=0.0), dict(nms_radius=-0.3),
                                 dict(nms_radius=float("nan")), dict(nms_radius=float("inf")),
                                 dict(beta=-0.1), dict(beta=float("nan")),
+                                dict(radius=0.0), dict(radius=float("nan")),
                                 dict(max_keypoints=MIN_KEYPOINTS - 1)])
 def test_inference_settings_out_of_range_are_user_errors(kw):
     """--nms_radius / --beta / --max_keypoints out of range (NaN included) name the setting,
@@ -299,3 +300,5 @@ def test_inference_settings_out_of_range_are_user_errors(kw):
     with pytest.raises(UserError, match=r"invalid inference settings .*" + next(iter(kw))):
         inference_config(CFG, **kw)
     assert inference_config(CFG, nms_radius=0.3, beta=0.0).nms_radius == 0.3
+    assert inference_config(CFG, radius=4.0).radius == 4.0       # --cluster_radius
+    assert inference_config(CFG).radius == CFG.radius             # None keeps the config's

@@ -422,7 +422,11 @@ def test_config_fine_tunes_the_shipped_weights():
     assert c.dataset == base.dataset == "synthetic"
     assert Path(c.init_from).is_file() and c.init_parts in INIT_PARTS
     _, shipped = pretrained.load_variables(c.init_from)
-    assert train_config.model_config(c) == shipped    # "all" parts load into the same network
+    # "all" parts load into the same network; it trains at the paper's 2 m ball, the one the
+    # shipped weights were trained at (they ship with a 4 m ball, an inference setting that no
+    # parameter's shape depends on)
+    assert train_config.model_config(c) == dataclasses.replace(shipped, radius=2.0)
+    assert shipped.radius == 4.0
     assert train_config.phase_loss(c, "full") == train_config.phase_loss(base, "full")
     doc = sys.modules[mixture_config.__name__].__doc__
     assert "python -m experiments.train --config=configs/mixture.py" in doc

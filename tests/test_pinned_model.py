@@ -4,14 +4,15 @@ Three seeded trials (``EvalSettings(trials=3, seed=0)``: each cloud randomly rot
 downsampled to 16,384 points, M = 1,024 keypoints, RANSAC 1.0 m / 99 % / cap 10,000, matching in
 the original's direction ``1to2``) with the weights in ``featnet_jax/weights``.
 
-Measured when this test was written (the shipped ``default`` weights, 2-core Xeon CPU, jax 0.10.2):
-precision at 1 m 16.92 % (370 of 2,187 overlapping keypoints of cloud 1; per trial 16.3 %,
-16.0 %, 18.5 %), success 3 of 3 (RTE 0.05-0.09 m, RRE 0.5-0.8 deg), 3,200 RANSAC iterations on
-average. The test fails when
+Measured when the default took the 4 m cluster ball (the shipped ``default`` weights,
+2026-12-25, 2-vCPU AMD EPYC; BUILD_NOTES.md section 9): precision at 1 m 23.43 % (510 of 2,177
+overlapping keypoints of cloud 1; per trial 23.7 %, 20.4 %, 26.2 %), success 3 of 3 (RTE
+0.08-0.14 m, RRE 0.2-0.6 deg), 1,229 RANSAC iterations on average (at the 2 m ball: 16.92 %,
+3,200). The test fails when
 
-* precision at 1 m < 16.92 % - 3.0 points (``PRECISION_MARGIN``): a single trial of the pair
-  varies between 15.4 % and 18.5 % over seeds 0-9, so 3 points absorb numerical differences
-  between CPUs and library versions, while random weights give a few per cent;
+* precision at 1 m < 23.43 % - 3.0 points (``PRECISION_MARGIN``): 3 points absorb numerical
+  differences between CPUs and library versions, while the same weights at the paper's 2 m
+  ball give ~17 % and random weights a few per cent;
 * success < 3 of 3 (margin 0 trials): every trial succeeds with an RTE ~20x inside the 2 m bound.
 
 Re-measure (and update the figures here) when the shipped weights change on purpose:
@@ -30,7 +31,7 @@ from featnet_jax.evaluation.protocol import EvalSettings, evaluate_registration
 
 TRIALS = 3
 #: Pooled precision at 1 m of the three trials, measured (see the module docstring).
-MEASURED_PRECISION_1M = 0.1692
+MEASURED_PRECISION_1M = 0.2343
 #: Allowed drop of the precision at 1 m, absolute (3 percentage points).
 PRECISION_MARGIN = 0.03
 #: Successful trials required (all of them: margin 0).

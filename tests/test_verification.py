@@ -178,7 +178,10 @@ def test_each_keypoint_budget_has_its_own_rules():
     assert acc.rule_for(e_vp, 0.3) is acc.TRUST_RULE_VIEWPOINTS_R03
     assert acc.rule_for(e_vp, 0.5) is acc.TRUST_RULE_VIEWPOINTS
     for without, with_viewpoints in acc.TRUST_RULES.values():
-        assert without["inlier_excess"] == with_viewpoints.guard["inlier_excess"] == 16
+        # every rule keeps at least the count-only guard of issue 18 (the 4 m ball's bounds
+        # ask for more: inlier_excess >= 46)
+        assert without["inlier_excess"] >= acc.ACCEPT_THRESHOLD == 16
+        assert with_viewpoints.guard["inlier_excess"] >= acc.ACCEPT_THRESHOLD
         assert all(n in acc.TRUST_STATISTICS for n in without)
     # an answer one bound of the 0.3 m rule refuses (its inliers spread over less of the
     # keypoints' extent than it needs) and the 0.5 m rule trusts: the budget decides
