@@ -25,9 +25,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from featnet_jax.config import inference_config  # noqa: E402
+from featnet_jax.errors import UserError  # noqa: E402
 from featnet_jax.loop_closure.closure import ClosureSettings, close_loops, list_scans  # noqa: E402
 from featnet_jax.loop_closure.tasks import ModelSpec  # noqa: E402
-from featnet_jax.pretrained import load_default, load_model  # noqa: E402
+from featnet_jax.pretrained import load_model  # noqa: E402
 from featnet_jax.sim import drives  # noqa: E402
 from featnet_jax.trajectories import read_trajectory  # noqa: E402
 
@@ -71,14 +72,15 @@ def main() -> None:
     ap.add_argument("--runs_dir", default="runs/loop_drives")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
     ap.add_argument("--nms_radius", type=float, default=None,
-                    help="r_nms of the default weights, metres (default: their config's)")
+                    help="r_nms of the weights, metres (default: their config's)")
     ap.add_argument("--checkpoint", default=None,
                     help="weights to run instead of the shipped default (a directory or file)")
     a = ap.parse_args()
-    config = None
-    if a.nms_radius is not None:
-        base = load_model(a.checkpoint, None)[1] if a.checkpoint else load_default()[1]
-        config = inference_config(base, nms_radius=a.nms_radius)
+    try:   # before any drive is written: a missing checkpoint or a bad r_nms is a usage error
+        config = load_model(a.checkpoint, None)[1]
+        config = None if a.nms_radius is None else inference_config(config, a.nms_radius)
+    except UserError as e:
+        ap.error(str(e))
     spec = ModelSpec(checkpoint=a.checkpoint, config=config)
     rows = []
     for name in a.drives.split(","):

@@ -68,3 +68,19 @@ def test_weak_finetune_usage_errors(args, message, tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and message in r.stderr, r.stderr[-2000:]
     assert not (tmp_path / "run").exists() and not (tmp_path / "data").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--checkpoint=/nonexistent/weights"], "no such checkpoint file or folder"),
+    (["--nms_radius=nan"], "invalid inference settings"),
+])
+def test_loop_drives_usage_errors(args, message, tmp_path):
+    """benchmarks/loop_drives.py checks its weights and r_nms before it writes a drive: a
+    usage error (exit 2) naming the problem, no traceback."""
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "loop_drives.py"), *args,
+                        "--drives=hdl64e_street", "--seeds=101",
+                        f"--data_dir={tmp_path / 'data'}", f"--runs_dir={tmp_path / 'runs'}"],
+                       cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and message in r.stderr, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "data").exists() and not (tmp_path / "runs").exists()
