@@ -316,6 +316,57 @@ def cross_validate(p: Problem, records: list[dict], guard: dict[str, float],
     return lines
 
 
+def choose_form(p: Problem, records: list[dict], guard: dict[str, float],
+                conj_names: list[str], candidates=None) -> tuple[str, list[str]]:
+    """Which form of rule replaces the shipped one: ``"bounds"`` (thresholds on
+    ``conj_names``) or ``"score"`` (the guard + a logistic score of ``candidates``), whichever
+    has the higher two-fold cross-validated :func:`objective` inside the calibration set (folds
+    by layout, as :func:`cross_validate`; ties: the bounds). Returns ``(form, report lines)``."""
+    fold = np.asarray([(r["src"][1] // 2) % 2 for r in records])
+    means = {}
+    for form in ("bounds", "score"):
+        obj = []
+        for f in (0, 1):
+            tr, te = p.subset(fold == f), p.subset(fold != f)
+            if form == "bounds":
+                th, _ = fit(tr, conj_names, {"inlier_excess": 16.0})
+                ok = accepted(te.stats, th)
+            else:
+                ok = score_accepted(te.stats, guard, fit_score(tr, guard, candidates))
+            obj.append(objective(ok, te))
+        means[form] = float(np.mean(obj))
+    form = "score" if means["score"] > means["bounds"] else "bounds"
+    return form, [f"\nform of the rule by cross-validated objective: bounds "
+                  f"{means['bounds']:+.4f}, guard + score {means['score']:+.4f} -> {form}"]
+
+
+#: Shares of wrong answers trusted at which :func:`tradeoff` reads the correct answers trusted.
+TRADEOFF_CAPS = (0.0025, 0.005, 0.01, 0.02, 0.05, 0.10, 0.20)
+
+
+def tradeoff(p: Problem, guard: dict[str, float], score: TrustScore,
+             caps=TRADEOFF_CAPS) -> list[str]:
+    """How far the evidence is from the targets: on the pairs of ``p``, the share of correct
+    answers trusted by ``guard`` + ``score`` with its threshold moved to the lowest value at
+    which at most ``cap`` of the wrong answers are trusted (pooled), for each cap; and the
+    guard's own share (no threshold on the score: the ceiling of any rule keeping the guard)."""
+    base = accepted(p.stats, guard)
+    values = score_values(p, score)
+    lines = ["\ntrade-off of the guard + score on these pairs (its threshold moved; pooled): "
+             f"the guard alone trusts {base[p.correct].mean():.1%} of the correct answers and "
+             f"{base[p.wrong].mean():.2%} of the wrong ones"]
+    cands = np.unique(values[base])
+    for cap in caps:
+        best = 0.0
+        for t in cands:           # ascending: the first threshold within the cap trusts most
+            ok = base & (values >= t)
+            if ok[p.wrong].mean() <= cap:
+                best = ok[p.correct].mean()
+                break
+        lines.append(f"  wrong trusted <= {cap:.2%}: correct trusted {best:.1%}")
+    return lines
+
+
 def _fmt(t) -> str:
     return f"{_share(t):6.1%} ({t[0]}/{t[1]})"
 
@@ -345,7 +396,9 @@ def analyse(args) -> None:
     cross-validation; the guard and a logistic score of all statistics), their cross-validated
     figures, and the validation set's figures of the old rule and both, for ``register``'s and
     ``register --icp``'s answers (per scene kind, sensor and cell for the shipped rule and for
-    the fitted form that would replace it). The last line is both rules as JSON."""
+    the fitted form that would replace it, :func:`choose_form`), and the fitted score's
+    :func:`tradeoff` on the validation set. The last line is both rules and the chosen form as
+    JSON."""
     cal, val = load(args.calibration, args.cache_dir), load(args.validation, args.cache_dir)
     lines = []
     if getattr(args, "viewpoints_only", False):
@@ -374,6 +427,9 @@ def analyse(args) -> None:
     lines.append(f"guard {json.dumps(GUARD)} + score fitted on the calibration set: "
                  f"{json.dumps(score.to_dict())}")
     lines += cross_validate(problem, rc, guard, list(th), candidates)
+    form, form_lines = choose_form(problem, rc, guard, list(th), candidates)
+    lines += form_lines
+    fitted = "guard + score" if form == "score" else "bounds"
     budget = acc.calibrated_radius(records_radius(val))
     shipped_rule = acc.TRUST_RULES[budget][1 if viewpoints else 0]
     shipped_name = (f"shipped at r_nms {budget:g} m (acceptance.TRUST_RULES[{budget:g}]"
@@ -395,17 +451,18 @@ def analyse(args) -> None:
         answer = "register's answer (RANSAC)" if mode == "ransac" else "register --icp's answer"
         lines.append(f"\n===== validation set, {answer} =====")
         lines += table("pooled", {k: figures(f(sv), lv, rv)["all"] for k, f in rules.items()})
-        # the shipped rule and the form fitted here that would replace it (bounds without
-        # viewpoints, the guard + score with them: acceptance.TRUST_RULE / _VIEWPOINTS)
-        for name in (shipped_name, "guard + score" if viewpoints else "bounds"):
+        # the shipped rule and the form fitted here that would replace it (choose_form)
+        for name in (shipped_name, fitted):
             ok = rules[name](sv)
             for title, key in (("per scene kind", lambda r: r["scene"]),
                                ("per sensor", lambda r: r["sensor"]),
                                ("per cell", lambda r: r["cell"])):
                 lines += table(f"{name}, {title}", figures(ok, lv, rv, key))
+        if mode == "ransac":
+            lines += tradeoff(Problem(sv, lv, rv), guard, score)
     text = "\n".join(lines)
     print(text)
     if args.markdown:
         with open(args.markdown, "w") as fh:
             fh.write("```\n" + text + "\n```\n")
-    print(json.dumps({"bounds": bounds, "guard": GUARD, "score": score.to_dict()}))
+    print(json.dumps({"form": form, "bounds": bounds, "guard": GUARD, "score": score.to_dict()}))
