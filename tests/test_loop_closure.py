@@ -99,7 +99,7 @@ def test_rerun_resumes_from_the_cache(local_run, drive_dir, monkeypatch):
                             gt=gt)
 
     # recalibrated trust rules: the cached verdicts are not reused either
-    looser = {**acceptance.TRUST_RULE, "inlier_excess": 8}
+    looser = {"inlier_excess": 8}       # any other rule (bounds or a score alike)
     monkeypatch.setitem(acceptance.TRUST_RULES, acceptance.RULE_NMS_RADIUS,
                         (looser, acceptance.TRUST_RULE_VIEWPOINTS))
     with pytest.raises(UserError,

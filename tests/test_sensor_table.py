@@ -233,7 +233,7 @@ def test_settings_name_the_trust_rules(monkeypatch):
     before = settings()
     assert before["trust_rules_sha256"] == acceptance.rules_digest()
     assert st.settings_differences(before, settings()) == []
-    looser = {**acceptance.TRUST_RULE, "inlier_excess": 8}
+    looser = {"inlier_excess": 8}       # any other rule (bounds or a score alike)
     monkeypatch.setitem(acceptance.TRUST_RULES, acceptance.RULE_NMS_RADIUS,
                         (looser, acceptance.TRUST_RULE_VIEWPOINTS))
     diff = st.settings_differences(before, settings())
