@@ -35,11 +35,11 @@ clouds' viewpoints (raw scans: :mod:`featnet_jax.free_space`), :data:`TRUST_RULE
 guard and a calibrated score of ten statistics, free space among them (held-out cells: 0.28 %
 of wrong answers and 70.3 % of correct ones trusted; on fresh cells of seeds 11 and 12 0.5 % and
 73.2 %, garages 1.9 %); without, :data:`TRUST_RULE`, bounds on two statistics (0.87 % and
-70.9 %; seeds 11 and 12: 1.3 % and 73.9 %, garages 4.7 %). Both fitted by ``benchmarks/trust_calibration.py``
-(docs/trust_calibration.md) at r_nms = 0.5 m; the counts they read move with the keypoint
-budget, so :data:`TRUST_RULES` holds a pair of rules per calibrated budget (also r_nms = 0.3 m:
-:data:`TRUST_RULE_R03`, :data:`TRUST_RULE_VIEWPOINTS_R03`) and :func:`rule_for` takes the
-budget of the registration it judges.
+70.9 %; seeds 11 and 12: 1.3 % and 73.9 %, garages 4.7 %). Both fitted by
+``benchmarks/trust_calibration.py`` (docs/trust_calibration.md) at r_nms = 0.5 m; the counts
+they read move with the keypoint budget, so :data:`TRUST_RULES` holds a pair of rules per
+calibrated budget (also r_nms = 0.3 m: :data:`TRUST_RULE_R03`, :data:`TRUST_RULE_VIEWPOINTS_R03`)
+and :func:`rule_for` takes the budget of the registration it judges.
 """
 from __future__ import annotations
 
