@@ -292,24 +292,31 @@ def score_accepted(stats: np.ndarray, guard: dict[str, float], score: TrustScore
     return accepted(stats, guard) & (score_values(out, score) >= score.threshold)
 
 
+def _held_out(p: Problem, records: list[dict], form: str, guard: dict[str, float],
+              conj_names: list[str], candidates=None):
+    """For each of the two folds of the calibration set (by layout: the parity of the source
+    cloud's pair), ``(the other fold, its pairs trusted)`` by the ``form`` of rule
+    (``"bounds"`` on ``conj_names`` or ``"score"``: ``guard`` + a score of ``candidates``)
+    fitted on the fold."""
+    fold = np.asarray([(r["src"][1] // 2) % 2 for r in records])
+    for f in (0, 1):
+        tr, te = p.subset(fold == f), p.subset(fold != f)
+        if form == "bounds":
+            th, _ = fit(tr, conj_names, {"inlier_excess": 16.0})
+            yield te, accepted(te.stats, th)
+        else:
+            yield te, score_accepted(te.stats, guard, fit_score(tr, guard, candidates))
+
+
 def cross_validate(p: Problem, records: list[dict], guard: dict[str, float],
                    conj_names: list[str], candidates=None) -> list[str]:
     """Both kinds of rule fitted on one fold of the calibration set (by layout) and scored on
     the other: correct and wrong answers trusted."""
-    fold = np.asarray([(r["src"][1] // 2) % 2 for r in records])
     lines = ["\ntwo-fold cross-validation inside the calibration set (fit on one fold, "
              "figures on the other; correct trusted / wrong trusted):"]
     for name in ("bounds", "score"):
-        row = []
-        for f in (0, 1):
-            tr, te = p.subset(fold == f), p.subset(fold != f)
-            if name == "bounds":
-                th, _ = fit(tr, conj_names, {"inlier_excess": 16.0})
-                ok = accepted(te.stats, th)
-            else:
-                sc = fit_score(tr, guard, candidates)
-                ok = score_accepted(te.stats, guard, sc)
-            row.append(f"{ok[te.correct].mean():.1%} / {ok[te.wrong].mean():.2%}")
+        row = [f"{ok[te.correct].mean():.1%} / {ok[te.wrong].mean():.2%}"
+               for te, ok in _held_out(p, records, name, guard, conj_names, candidates)]
         label = ("bounds on " + " + ".join(conj_names) if name == "bounds"
                  else "guard + logistic score of all statistics")
         lines.append(f"  {label}: fold 0 -> 1 {row[0]}, fold 1 -> 0 {row[1]}")
@@ -322,19 +329,8 @@ def choose_form(p: Problem, records: list[dict], guard: dict[str, float],
     ``conj_names``) or ``"score"`` (the guard + a logistic score of ``candidates``), whichever
     has the higher two-fold cross-validated :func:`objective` inside the calibration set (folds
     by layout, as :func:`cross_validate`; ties: the bounds). Returns ``(form, report lines)``."""
-    fold = np.asarray([(r["src"][1] // 2) % 2 for r in records])
-    means = {}
-    for form in ("bounds", "score"):
-        obj = []
-        for f in (0, 1):
-            tr, te = p.subset(fold == f), p.subset(fold != f)
-            if form == "bounds":
-                th, _ = fit(tr, conj_names, {"inlier_excess": 16.0})
-                ok = accepted(te.stats, th)
-            else:
-                ok = score_accepted(te.stats, guard, fit_score(tr, guard, candidates))
-            obj.append(objective(ok, te))
-        means[form] = float(np.mean(obj))
+    means = {form: float(np.mean([objective(ok, te) for te, ok in _held_out(
+        p, records, form, guard, conj_names, candidates)])) for form in ("bounds", "score")}
     form = "score" if means["score"] > means["bounds"] else "bounds"
     return form, [f"\nform of the rule by cross-validated objective: bounds "
                   f"{means['bounds']:+.4f}, guard + score {means['score']:+.4f} -> {form}"]
