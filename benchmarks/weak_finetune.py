@@ -17,6 +17,10 @@ Steps (each skipped when its output exists, so a rerun goes on):
    McNemar on success, paired bootstrap on precision), and ``evaluate --dataset=example``
    (the real Oxford pair, 30 trials) for both when ``../shared`` has it.
 
+``--track_poses`` writes the GPS track's rough poses (positions, level, yaw the direction of
+travel) into the training set and trains ``weak+pose``: still nothing but the GPS fixes, now
+also at the cluster level (negatives a few metres apart, which whole-cloud triplets never
+have); ``--set model.pose_neg_radius=8.0`` widens its negatives beyond the fixes' errors.
 ``--replay=vlp16_street:120,121`` adds drives of other scenes to the user's (GPS only as
 well), so that the fine-tune keeps seeing the streets the default was good at.
 ``--set model.radius=4.0`` passes more overrides to ``train`` after the recipe's (here a wider
@@ -123,6 +127,10 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="more train overrides after the recipe's, e.g. model.radius=4.0 (the "
                          "ball of detector and descriptor: wider context); repeatable")
+    ap.add_argument("--track_poses", action="store_true",
+                    help="the GPS track's rough poses in the training set (make_training_set "
+                         "--track_poses) and the loss weak+pose: GPS-only supervision at the "
+                         "cluster level; its tolerance via --set model.pose_neg_radius=M")
     ap.add_argument("--data", default="data/drives")
     a = ap.parse_args()
     bad = [s for s in a.set if "=" not in s]
@@ -135,13 +143,15 @@ def main() -> None:
     user = combined_drive(user_drives, data)
     train_set = root / "training_set"
     run("experiments.make_training_set", f"--scans={user / 'velodyne'}",
-        f"--poses={user / 'gps.csv'}", f"--out={train_set}")
+        f"--poses={user / 'gps.csv'}", f"--out={train_set}",
+        *(["--track_poses"] if a.track_poses else []))
     workdir = root / "train"
     run("experiments.train", "--dataset=oxford", f"--data_dir={train_set}", f"--workdir={workdir}",
         "--init_from=default", "--set", "loss=weak", "--set", f"full_steps={a.steps}",
         "--set", f"optimizer.lr={a.lr}", "--set", "optimizer.schedule=cosine",
         "--set", "model.num_clusters=256", "--set", f"checkpoint_every_steps={min(200, a.steps)}",
         "--set", f"keep_checkpoints={a.steps // min(200, a.steps) + 1}",
+        *(["--set", "loss=weak+pose"] if a.track_poses else []),
         *[x for kv in a.set for x in ("--set", kv)])
     run("experiments.export_weights", f"--workdir={workdir}", f"--out={root / 'weights'}",
         "--which=latest", "--overwrite")

@@ -17,6 +17,11 @@ Examples:
   python -m experiments.make_training_set --scans=drive/pcd --poses=drive/gps.csv \
       --times=drive/scan_times.txt --out=data/train_mine
 
+  # the same with the GPS track's rough poses in train/poses.txt (level, yaw the direction of
+  # travel), for a pose loss with a tolerance as wide as GPS errors
+  python -m experiments.make_training_set --scans=data/drives/vlp16_0/velodyne \
+      --poses=data/drives/vlp16_0/gps.csv --track_poses --out=data/train_vlp16_0_track
+
   # then train (the paper's weak loss), or fine-tune the shipped weights on it
   python -m experiments.train --dataset=oxford --data_dir=data/train_vlp16_0 --workdir=runs/mine
   python -m experiments.train --dataset=oxford --data_dir=data/train_vlp16_0 \
@@ -71,6 +76,10 @@ flags.DEFINE_integer("cluster_pairs", fd.DEFAULT_CLUSTER_PAIRS, "validation clus
                      "(clusters/), written only when the trajectory has orientations (0: none)")
 flags.DEFINE_integer("seed", 0, "seed of the cluster pairs")
 flags.DEFINE_integer("cols", None, "columns of .bin scans (3, 4 or 6; default inferred)")
+flags.DEFINE_bool("track_poses", False, "positions only: write train/poses.txt with the rough "
+                  "poses of the GPS track (level, yaw the direction of travel over "
+                  f"{fd.TRACK_HEADING_BASELINE_M:g} m), for a pose loss tolerant of their errors "
+                  "(a vehicle's track; not for hand-held or reversing sensors)")
 flags.DEFINE_bool("progress", True, "show a progress bar")
 
 
@@ -100,7 +109,7 @@ def main(argv):
         min_points=FLAGS.min_points, accumulate=FLAGS.accumulate,
         positive_radius=FLAGS.positive_radius, non_negative_radius=FLAGS.non_negative_radius,
         num_cluster_pairs=FLAGS.cluster_pairs, seed=FLAGS.seed, cols=FLAGS.cols,
-        progress=FLAGS.progress, source=FLAGS.poses)
+        progress=FLAGS.progress, source=FLAGS.poses, track_poses=FLAGS.track_poses)
     skipped = sum(s["skipped"].values())
     print(f"{s['clouds']} training clouds from {s['scans']} scans ({s['chosen_scans']} chosen "
           f"every {FLAGS.spacing:g} m"
@@ -111,6 +120,8 @@ def main(argv):
           f"{s['positive_pairs']} positive pairs, {s['clouds_without_positive']} clouds without "
           f"a positive; {s['cluster_pairs']} validation cluster pairs"
           + ("" if s["poses_written"] else " (positions only: no poses.txt, no clusters/)")
+          + (" (poses.txt: the GPS track's rough poses)" if s["pose_source"] == "gps_track"
+             else "")
           + f" -> {FLAGS.out}" + (" (already written)" if s["finished_before"] else ""))
     # the command line of experiments.train (its flags, so built from names rather than text)
     train = [("dataset", "oxford"), ("data_dir", FLAGS.out), ("workdir", "RUN")]

@@ -154,17 +154,37 @@ def _quaternion_rotations(q_wxyz: np.ndarray, where: list[str]) -> np.ndarray:
     ], axis=1)
 
 
-def travel_yaw(positions: np.ndarray) -> np.ndarray:
+def track_poses(positions: np.ndarray, baseline_m: float, max_gap_m: float = 20.0
+                ) -> np.ndarray:
+    """Rough poses of a positions-only trajectory: ``(N, 4, 4)`` float64, the positions with a
+    level attitude whose yaw is the direction of travel over ``baseline_m`` metres
+    (:func:`travel_yaw`), taken within each stretch of the track between jumps of more than
+    ``max_gap_m`` metres from one position to the next (drives put side by side, a GPS
+    outage). What a GPS track says of a vehicle's pose: its errors are the fixes' (a couple of
+    metres, less between fixes seconds apart) and the vehicle's crab angle; a hand-held or
+    reversing sensor does not point where it travels."""
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    jumps = np.flatnonzero(np.hypot(*np.diff(p[:, :2], axis=0).T) > max_gap_m) + 1
+    return np.concatenate([_poses_from_positions(part, baseline_m)
+                           for part in np.split(p, jumps)]) if len(p) else np.zeros((0, 4, 4))
+
+
+def travel_yaw(positions: np.ndarray, baseline_m: float = 0.0) -> np.ndarray:
     """Yaw of a positions-only trajectory guessed from the direction of travel.
 
     Scan ``k``'s yaw is the direction of the horizontal displacement ``p[k+1] - p[k-1]`` (one
-    neighbour at the ends). A scan whose neighbours are less than :data:`STATIONARY_M` apart
+    neighbour at the ends); with ``baseline_m > 0``, of ``p[a] - p[b]`` for the nearest scans
+    ``b`` before and ``a`` after ``k`` at least ``baseline_m / 2`` of horizontal travel away (the
+    ends where there are none), so that a GPS position's noise of ``sigma`` metres tilts the
+    yaw by about ``sigma / baseline_m`` radians instead of ``sigma / spacing``. A scan whose neighbours are less than :data:`STATIONARY_M` apart
     (it has not moved) keeps the previous scan's yaw; scans before the first move take the
     first move's yaw; a trajectory that never moves gets yaw 0. This is a guess: a vehicle's
     heading, not a measured attitude (no roll, pitch, crab angle or reversing).
 
     Args:
       positions: (N, 3) float64, metres, world frame (z up).
+      baseline_m: horizontal travel, metres, between the two positions a yaw is taken from (0:
+        the scan's two neighbours).
     Returns:
       (N,) float64 yaw, radians, counter-clockwise about z from the world x axis.
     """
@@ -173,8 +193,14 @@ def travel_yaw(positions: np.ndarray) -> np.ndarray:
     yaw = np.zeros(n)
     if n < 2:
         return yaw
-    after = np.minimum(np.arange(n) + 1, n - 1)
-    before = np.maximum(np.arange(n) - 1, 0)
+    if baseline_m > 0:
+        travelled = np.r_[0.0, np.cumsum(np.hypot(*np.diff(p[:, :2], axis=0).T))]
+        half = baseline_m / 2
+        after = np.minimum(np.searchsorted(travelled, travelled + half, "left"), n - 1)
+        before = np.maximum(np.searchsorted(travelled, travelled - half, "right") - 1, 0)
+    else:
+        after = np.minimum(np.arange(n) + 1, n - 1)
+        before = np.maximum(np.arange(n) - 1, 0)
     d = p[after, :2] - p[before, :2]
     moved = np.hypot(d[:, 0], d[:, 1]) >= STATIONARY_M
     if not moved.any():
@@ -188,9 +214,10 @@ def travel_yaw(positions: np.ndarray) -> np.ndarray:
     return yaw
 
 
-def _poses_from_positions(positions: np.ndarray) -> np.ndarray:
-    """(N, 3) positions -> (N, 4, 4) poses, level, yaw from :func:`travel_yaw`."""
-    yaw = travel_yaw(positions)
+def _poses_from_positions(positions: np.ndarray, baseline_m: float = 0.0) -> np.ndarray:
+    """(N, 3) positions -> (N, 4, 4) poses, level, yaw from :func:`travel_yaw` (``baseline_m``
+    as there)."""
+    yaw = travel_yaw(positions, baseline_m)
     poses = np.tile(np.eye(4), (len(positions), 1, 1))
     c, s = np.cos(yaw), np.sin(yaw)
     poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = c, -s, s, c

@@ -258,6 +258,39 @@ def test_set_with_orientations_has_poses_and_cluster_pairs(pose_set, drive_dir):
     assert pipe.batch_at(0)["has_pose"].tolist() == [True, True]
 
 
+def test_track_poses_are_the_gps_track_levelled_along_the_travel(drive_dir, tmp_path):
+    """``track_poses``: poses.txt from GPS positions alone (the fixes as they are, the yaw of
+    the travel), close to the exact poses as a GPS track is (the fixes' metres, a few degrees);
+    no cluster pairs; the pipeline serves them as poses."""
+    gps = read_trajectory(drive_dir / "gps.csv")
+    out = tmp_path / "track"
+    s = fd.make_training_set(list_scans(drive_dir / "velodyne"), gps, out, progress=False,
+                             track_poses=True)
+    assert s["poses_written"] and s["pose_source"] == "gps_track" and s["cluster_pairs"] == 0
+    assert not (out / "clusters").exists()
+    ds = OxfordDataset(out)
+    assert ds.has_poses
+    kept = [int(line.split()[1]) for line in
+            (out / "train" / "scans.txt").read_text().splitlines()[1:]]
+    gt = read_trajectory(drive_dir / "poses.txt").poses[kept]
+    np.testing.assert_allclose(ds.train_poses[:, :3, 3], gps.poses[kept, :3, 3], atol=1e-5)
+    R = ds.train_poses[:, :3, :3]
+    np.testing.assert_allclose(R[:, 2], np.tile([0.0, 0.0, 1.0], (len(R), 1)), atol=1e-9)
+    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    yaw_gt = np.arctan2(gt[:, 1, 0], gt[:, 0, 0])
+    err = np.degrees(np.abs(np.angle(np.exp(1j * (yaw - yaw_gt)))))
+    assert np.median(err) < 5.0, err
+    pipe = make_pipeline(ds, batch_size=2, num_points=256, prefetch=1, num_threads=1)
+    assert pipe.batch_at(0)["has_pose"].tolist() == [True, True]
+    # the option is for positions only, and another choice of it is other settings
+    with pytest.raises(UserError, match="track poses are for positions-only trajectories"):
+        fd.make_training_set(list_scans(drive_dir / "velodyne"),
+                             read_trajectory(drive_dir / "poses.txt"), tmp_path / "x",
+                             progress=False, track_poses=True)
+    with pytest.raises(UserError):
+        fd.make_training_set(list_scans(drive_dir / "velodyne"), gps, out, progress=False)
+
+
 def test_accumulated_scans_are_mapped_into_the_kept_scans_frame(drive_dir, tmp_path):
     traj = read_trajectory(drive_dir / "poses.txt")
     scans = list_scans(drive_dir / "velodyne")
@@ -319,6 +352,23 @@ def test_fine_tune_from_named_weights_with_the_weak_loss(gps_set, tmp_path):
     assert len(got) == len(want)
     for x, y in zip(got, want):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6)
+
+
+def test_fine_tune_with_the_gps_tracks_poses(drive_dir, tmp_path):
+    """``weak+pose`` on a set of GPS positions with ``track_poses``: the pose term is trained
+    from the track's rough poses (one full-phase step from the shipped weights)."""
+    out = tmp_path / "track"
+    fd.make_training_set(list_scans(drive_dir / "velodyne"), read_trajectory(
+        drive_dir / "gps.csv"), out, progress=False, track_poses=True)
+    work = tmp_path / "run"
+    r = run_cli("train", "--dataset=tiny", f"--data_dir={out}", f"--workdir={work}",
+                "--init_from=default", "--set=dataset=oxford", "--set=loss=weak+pose",
+                "--set=model.detector_loss=weak", "--set=model.pose_neg_radius=8.0",
+                "--set=full_steps=1", "--set=log_every_steps=1", "--progress=false")
+    assert r.returncode == 0, r.stderr
+    rows = [json.loads(line) for line in (work / "metrics.jsonl").read_text().splitlines()]
+    step = [m for m in rows if m.get("phase") == "full"][-1]
+    assert np.isfinite(step["pose_loss"]) and step["pose_valid"] > 0, step
 
 
 def test_init_from_errors_are_one_line(gps_set, tmp_path):

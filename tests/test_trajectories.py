@@ -5,7 +5,8 @@ import pytest
 from featnet_jax.errors import UserError
 from featnet_jax.geometry import make_transform, quat_to_matrix, rotation_z
 from featnet_jax.trajectories import (Trajectory, TrajectoryError, read_kitti_calib,
-                                      read_trajectory, relative, travel_yaw, write_trajectory)
+                                      read_trajectory, relative, track_poses, travel_yaw,
+                                      write_trajectory)
 
 #: KITTI odometry's velodyne -> camera (sequence 00's calib.txt "Tr:"), rounded as there.
 KITTI_TR = np.array([
@@ -151,6 +152,34 @@ def test_positions_only_csv(tmp_path):
     d = read_trajectory(tmp_path / "d.csv")
     np.testing.assert_allclose(np.arctan2(d.poses[:, 1, 0], d.poses[:, 0, 0]), np.pi / 4)
     np.testing.assert_array_equal(travel_yaw(np.zeros((3, 3))), np.zeros(3))
+
+
+def test_travel_yaw_over_a_baseline_and_track_poses():
+    # a straight track along x, fixes 2 m apart, off it laterally by 0.3, 0, -0.3, 0 m in
+    # turn: the neighbours' yaw swings by atan(0.6 / 4) = 8.5 deg; over 10 m of travel (the
+    # fixes 6 m before and after) by atan(0.6 / 12) = 2.9 deg (inside; the ends one-sided)
+    x = np.arange(0.0, 60.0, 2.0)
+    off = np.array([0.3, 0.0, -0.3, 0.0])[np.arange(len(x)) % 4]
+    p = np.c_[x, off, np.zeros_like(x)]
+    inner = slice(3, -3)
+    assert np.degrees(np.abs(travel_yaw(p)[inner])).max() == pytest.approx(8.53, abs=0.01)
+    assert np.degrees(np.abs(travel_yaw(p, 10.0)[inner])).max() == pytest.approx(2.86, abs=0.01)
+    np.testing.assert_allclose(travel_yaw(p, 0.0), travel_yaw(p))
+    # a turn through 90 deg: far from it, the yaw of each leg
+    leg = np.arange(0.0, 40.0, 1.0)
+    turn = np.r_[np.c_[leg, 0 * leg, 0 * leg], np.c_[0 * leg + 40.0, leg, 0 * leg]]
+    yaw = np.degrees(travel_yaw(turn, 10.0))
+    np.testing.assert_allclose(yaw[:30], 0.0, atol=1e-9)
+    np.testing.assert_allclose(yaw[-30:], 90.0, atol=1e-9)
+    # track poses: level, through the positions, each stretch between jumps on its own
+    jump = np.r_[p, p + [500.0, 0.0, 0.0]][:, [1, 0, 2]]      # two tracks along y, 500 m apart
+    T = track_poses(jump, 10.0)
+    assert T.shape == (len(jump), 4, 4)
+    np.testing.assert_allclose(T[:, :3, 3], jump)
+    np.testing.assert_allclose(T[:, 2, :3], [[0.0, 0.0, 1.0]] * len(jump), atol=1e-12)
+    yaw = np.degrees(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
+    assert np.abs(yaw - 90.0).max() <= 5.0          # no stretch takes the jump's direction
+    assert track_poses(np.zeros((0, 3)), 10.0).shape == (0, 4, 4)
 
 
 def test_relative():

@@ -27,6 +27,10 @@ Positions alone suffice: they only give the 5 m / 50 m labels (horizontal distan
 ``sim/layouts.write_train_index``). With orientations (a KITTI, TUM or CSV-with-quaternion
 trajectory) the set also gets ``train/poses.txt`` (the trajectory's poses, so ``weak+pose``
 losses can be used) and validation cluster pairs ``clusters/`` (:func:`cluster_pairs`).
+Positions alone with ``track_poses``: ``train/poses.txt`` holds the rough poses a GPS track
+gives (``trajectories.track_poses``: the positions, level, yaw the direction of travel over
+:data:`TRACK_HEADING_BASELINE_M`), so that a pose loss with a tolerance as wide as their errors
+can use them; no cluster pairs (validation needs exact poses).
 
 Layout under ``out``::
 
@@ -35,7 +39,8 @@ Layout under ``out``::
     train/train.txt         path | positives | non-negatives (0-based line indices)
     train/metadata.txt      idx x y z: the scan's position (the cloud's origin)
     train/scans.txt         idx scan-index scan-file: where each cloud came from
-    train/poses.txt         only with orientations: idx + the 3x4 pose, cloud frame -> world
+    train/poses.txt         only with orientations (or track_poses): idx + the 3x4 pose,
+                            cloud frame -> world
     clusters/               only with orientations: filenames.txt, {i}_0.bin, {i}_1.bin
     COMPLETE                written last: the summary (JSON)
 
@@ -61,7 +66,7 @@ from featnet_jax.datasets.kitti import preprocess_scan
 from featnet_jax.datasets.oxford import cluster_file_names
 from featnet_jax.errors import UserError
 from featnet_jax.io import clean_points, read_point_cloud, write_bin
-from featnet_jax.trajectories import Trajectory, relative
+from featnet_jax.trajectories import Trajectory, relative, track_poses as gps_track_poses
 
 #: Bumped when a change alters the bytes written for the same settings.
 VERSION = 1
@@ -83,6 +88,9 @@ POSITIVE_RADIUS_M = 5.0
 NON_NEGATIVE_RADIUS_M = 50.0
 #: Validation cluster pairs: 4 m balls (the original's clusters/), at least this many points.
 CLUSTER_RADIUS_M = 4.0
+#: Horizontal travel, metres, over which ``track_poses`` takes a cloud's yaw from the GPS
+#: positions (their ~0.3 m white noise then tilts it by ~2 deg, not ~10 deg at 2 m spacing).
+TRACK_HEADING_BASELINE_M = 10.0
 MIN_CLUSTER_POINTS = 100
 #: A matching pair's two clouds have sensors at most this far apart, m (KITTI's test pairs).
 MATCH_DISTANCE_M = 10.0
@@ -388,7 +396,7 @@ def make_training_set(scans: Sequence[str | os.PathLike], trajectory: Trajectory
                       non_negative_radius: float = NON_NEGATIVE_RADIUS_M,
                       num_cluster_pairs: int = DEFAULT_CLUSTER_PAIRS, seed: int = 0,
                       cols: int | None = None, progress: bool = True,
-                      source: str = "the trajectory") -> dict:
+                      source: str = "the trajectory", track_poses: bool = False) -> dict:
     """Write (or resume, or find finished) the training set of ``scans`` in ``out``.
 
     Args:
@@ -406,16 +414,20 @@ def make_training_set(scans: Sequence[str | os.PathLike], trajectory: Trajectory
       num_cluster_pairs: validation cluster pairs (with orientations only; 0: none).
       seed: of the cluster pairs. cols: columns of ``.bin`` scans (None: inferred).
       source: how messages name the trajectory (its file).
+      track_poses: positions only: write ``train/poses.txt`` with the rough poses of the GPS
+        track (``trajectories.track_poses``), for a pose loss tolerant of their errors.
 
     Returns:
       The summary (also in ``out/COMPLETE``): ``clouds``, ``scans``, ``skipped`` (reason ->
       count), ``triplet_anchors`` (clouds with a positive and a negative), ``positive_pairs``,
-      ``clouds_without_positive``, ``cluster_pairs``, ``poses_written``, ``route_length_m``,
+      ``clouds_without_positive``, ``cluster_pairs``, ``poses_written``, ``pose_source``
+      (``"trajectory"``, ``"gps_track"`` or None), ``route_length_m``,
       ``settings``, ``seconds``; ``finished_before`` True when ``out`` was already complete.
 
     Raises:
       UserError: no scans, a count mismatch, bad settings, an unreadable scan (naming it),
-        ``accumulate > 1`` without orientations, or ``out`` holding something else.
+        ``accumulate > 1`` without orientations, ``track_poses`` with them, or ``out``
+        holding something else.
     """
     t0 = time.time()
     scans = [Path(p) for p in scans]
@@ -435,6 +447,9 @@ def make_training_set(scans: Sequence[str | os.PathLike], trajectory: Trajectory
     if accumulate > 1 and not orientation:
         raise UserError(f"accumulating {accumulate} scans needs their orientations; {source} "
                         "holds positions only (use accumulate 1)")
+    if track_poses and orientation:
+        raise UserError(f"track poses are for positions-only trajectories; {source} has "
+                        "orientations (its own poses are written without it)")
     if num_cluster_pairs < 0:
         raise UserError(f"cluster pairs must be >= 0, got {num_cluster_pairs}")
     poses = scan_poses(trajectory, len(scans), times, source)
@@ -446,6 +461,8 @@ def make_training_set(scans: Sequence[str | os.PathLike], trajectory: Trajectory
               "non_negative_radius": float(non_negative_radius),
               "cluster_pairs": int(num_cluster_pairs) if orientation else 0, "seed": int(seed),
               "cols": cols}
+    if track_poses:      # only then: sets written before the option keep their settings
+        params["track_poses_baseline_m"] = TRACK_HEADING_BASELINE_M
     out = Path(out)
     settings = _settings(scans, poses, orientation, params)
     done = _check_out(out, settings)
@@ -497,8 +514,15 @@ def make_training_set(scans: Sequence[str | os.PathLike], trajectory: Trajectory
     positives, non_negatives = weak_labels(pos_k, positive_radius, non_negative_radius)
     anchors = triplet_anchors(positives, non_negatives)
     rels = [f"{CLOUD_DIR}/{i:06d}.bin" for i in kept]
-    write_index(train_dir, rels, pos_k, positives, non_negatives,
-                poses[kept] if orientation else None, [(i, scans[i].name) for i in kept])
+    if orientation:
+        written, pose_source = poses[kept], "trajectory"
+    elif track_poses:    # the track's yaw over the drive's order, then the kept clouds'
+        written, pose_source = gps_track_poses(positions, TRACK_HEADING_BASELINE_M)[kept], \
+            "gps_track"
+    else:
+        written, pose_source = None, None
+    write_index(train_dir, rels, pos_k, positives, non_negatives, written,
+                [(i, scans[i].name) for i in kept])
 
     labels = []
     if orientation and num_cluster_pairs and len(kept) > 1:
@@ -519,7 +543,7 @@ def make_training_set(scans: Sequence[str | os.PathLike], trajectory: Trajectory
                "positive_pairs": int(sum(len(p) for p in positives) // 2),
                "clouds_without_positive": int(sum(not p for p in positives)),
                "cluster_pairs": len(labels), "matching_cluster_pairs": int(sum(labels)),
-               "poses_written": orientation,
+               "poses_written": written is not None, "pose_source": pose_source,
                "route_length_m": round(float(step.sum()), 2), "settings": settings,
                "seconds": round(time.time() - t0, 1)}
     if not len(anchors):
