@@ -120,7 +120,7 @@ def main(argv):
           f"{s['positive_pairs']} positive pairs, {s['clouds_without_positive']} clouds without "
           f"a positive; {s['cluster_pairs']} validation cluster pairs"
           + ("" if s["poses_written"] else " (positions only: no poses.txt, no clusters/)")
-          + (" (poses.txt: the GPS track's rough poses)" if s["pose_source"] == "gps_track"
+          + (" (poses.txt: the GPS track's rough poses)" if s.get("pose_source") == "gps_track"
              else "")
           + f" -> {FLAGS.out}" + (" (already written)" if s["finished_before"] else ""))
     # the command line of experiments.train (its flags, so built from names rather than text)

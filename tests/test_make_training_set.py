@@ -124,8 +124,16 @@ def test_the_pipeline_serves_triplet_batches(gps_set):
         assert n not in ds.non_negatives(a) and n != a and n not in ds.positives(a)
 
 
-def test_cli_reports_counts_and_skips_a_finished_set(gps_set, drive_dir):
+def test_cli_reports_counts_and_skips_a_finished_set(gps_set, drive_dir, tmp_path):
     out, s = gps_set
+    # a set finished before the summary recorded its poses' source reads as it did
+    old = shutil.copytree(out, tmp_path / "old")
+    summary = json.loads((old / fd.MARKER).read_text())
+    summary.pop("pose_source")
+    (old / fd.MARKER).write_text(json.dumps(summary))
+    r = run_cli("make_training_set", f"--scans={drive_dir / 'velodyne'}",
+                f"--poses={drive_dir / 'gps.csv'}", f"--out={old}", "--progress=false")
+    assert r.returncode == 0 and "(already written)" in r.stdout, r.stderr
     r = run_cli("make_training_set", f"--scans={drive_dir / 'velodyne'}",
                 f"--poses={drive_dir / 'gps.csv'}", f"--out={out}", "--progress=false")
     assert r.returncode == 0, r.stderr
