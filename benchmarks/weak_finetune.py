@@ -21,6 +21,7 @@ Steps (each skipped when its output exists, so a rerun goes on):
 travel) into the training set and trains ``weak+pose``: still nothing but the GPS fixes, now
 also at the cluster level (negatives a few metres apart, which whole-cloud triplets never
 have); ``--set model.pose_neg_radius=8.0`` widens its negatives beyond the fixes' errors.
+Experimental: its one run so far (VLP-16 garages) broke the network (BUILD_NOTES.md section 11).
 ``--replay=vlp16_street:120,121`` adds drives of other scenes to the user's (GPS only as
 well), so that the fine-tune keeps seeing the streets the default was good at.
 ``--set model.radius=4.0`` passes more overrides to ``train`` after the recipe's (here a wider

@@ -79,7 +79,8 @@ flags.DEFINE_integer("cols", None, "columns of .bin scans (3, 4 or 6; default in
 flags.DEFINE_bool("track_poses", False, "positions only: write train/poses.txt with the rough "
                   "poses of the GPS track (level, yaw the direction of travel over "
                   f"{fd.TRACK_HEADING_BASELINE_M:g} m), for a pose loss tolerant of their errors "
-                  "(a vehicle's track; not for hand-held or reversing sensors)")
+                  "(a vehicle's track; not for hand-held or reversing sensors; experimental: "
+                  "BUILD_NOTES.md section 11)")
 flags.DEFINE_bool("progress", True, "show a progress bar")
 
 
